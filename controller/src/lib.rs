@@ -1,0 +1,1 @@
+//! VSDC + KVS + RDC control laws.

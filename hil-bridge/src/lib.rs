@@ -1,0 +1,1 @@
+//! LCM <-> SocketCAN bridge to CiA 402 drives.

@@ -1,0 +1,1 @@
+//! Generator of Rust code from LCM type definitions.

@@ -1,0 +1,1 @@
+//! Simulated plant: robot physics, target and camera.
