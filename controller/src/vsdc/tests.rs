@@ -1,0 +1,343 @@
+use super::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use std::collections::VecDeque;
+
+const DT_US: i64 = 1000;
+/// 30 Hz camera: a capture every 33 or 34 ms (integer ms), delivered 33 ms later.
+const LATENCY_US: i64 = 33_000;
+
+/// Damped swing in the y-z plane, as in the paper's Fig 5 (pendulum of length 1 m under the
+/// conveyor): y = A e^{-zeta w t} cos(w_d t), z follows the pendulum arc, x fixed.
+fn swing(t: f64) -> Vector3<f64> {
+    let (a, w, zeta): (f64, f64, f64) = (0.15, std::f64::consts::TAU * 0.5, 0.03);
+    let wd = w * (1.0 - zeta * zeta).sqrt();
+    let y = a * (-zeta * w * t).exp() * (wd * t).cos();
+    let len = 1.0;
+    let z = -len * (1.0 - (y / len).powi(2)).sqrt();
+    Vector3::new(1.2, y, 1.0 + z + len)
+}
+
+fn osc_model() -> MotionModel {
+    let w = std::f64::consts::TAU * 0.5;
+    MotionModel::DampedOscillator {
+        // z swings at twice the frequency of y with a small amplitude.
+        omega: [w, w, 2.0 * w],
+        zeta: [0.03, 0.03, 0.06],
+        center_psd: 1e-5,
+        accel_psd: 1e-3,
+    }
+}
+
+struct RunResult {
+    rms_mm: f64,
+    max_mm: f64,
+}
+
+/// Run the estimator on the synthetic swing with a camera that moves with `camera_at(t)`;
+/// `compensate` = false stamps each measurement with its arrival time (no latency compensation).
+fn run(
+    model: MotionModel,
+    compensate: bool,
+    seconds: f64,
+    sigma: f64,
+    camera_at: impl Fn(f64) -> Isometry3<f64>,
+) -> RunResult {
+    let cfg = VsdcConfig {
+        model,
+        ..VsdcConfig::default()
+    };
+    let mut v = Vsdc::new(cfg).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let noise = Normal::new(0.0, sigma).unwrap();
+    let mut pending: VecDeque<(i64, CameraMeasurement)> = VecDeque::new();
+    let mut est = TargetEstimate::default();
+    let (mut sq, mut n, mut max) = (0.0, 0usize, 0.0f64);
+    let steps = (seconds * 1000.0) as i64;
+    for k in 0..steps {
+        let now = k * DT_US;
+        let t = now as f64 * 1e-6;
+        // Capture at 30 Hz (k*1000/30 rounded to ms).
+        if (k * 30) % 1000 < 30 {
+            let cam = camera_at(t);
+            let p_cam = cam.inverse() * nalgebra::Point3::from(swing(t))
+                + Vector3::new(
+                    noise.sample(&mut rng),
+                    noise.sample(&mut rng),
+                    noise.sample(&mut rng),
+                );
+            let arrival = now + LATENCY_US;
+            pending.push_back((
+                arrival,
+                CameraMeasurement {
+                    capture_us: if compensate { now } else { arrival },
+                    valid: true,
+                    position: p_cam.coords,
+                    orientation: None,
+                    position_sigma: sigma,
+                },
+            ));
+        }
+        let measurement = match pending.front() {
+            Some((a, _)) if *a <= now => pending.pop_front().map(|(_, m)| m),
+            _ => None,
+        };
+        v.step(
+            now,
+            &VsdcInputs {
+                camera_pose: camera_at(t),
+                measurement,
+            },
+            &mut est,
+        );
+        if t >= 2.0 {
+            let e = (est.position - swing(t)).norm() * 1e3;
+            sq += e * e;
+            n += 1;
+            max = max.max(e);
+        }
+    }
+    RunResult {
+        rms_mm: (sq / n as f64).sqrt(),
+        max_mm: max,
+    }
+}
+
+fn fixed_camera(_t: f64) -> Isometry3<f64> {
+    Isometry3::translation(0.2, -0.1, 0.9)
+}
+
+#[test]
+fn damped_swing_both_models_track_and_oscillator_is_better() {
+    let ca = run(MotionModel::default(), true, 12.0, 0.002, fixed_camera);
+    let osc = run(osc_model(), true, 12.0, 0.002, fixed_camera);
+    println!(
+        "VSDC damped swing (A=0.15 m, 0.5 Hz, sigma 2 mm, 33 ms latency, 30 Hz): \
+         constant-acceleration RMS {:.2} mm max {:.2} mm; damped-oscillator RMS {:.2} mm max {:.2} mm",
+        ca.rms_mm, ca.max_mm, osc.rms_mm, osc.max_mm
+    );
+    // Bounds: uncompensated, the 33 ms latency alone costs about 7 mm RMS on this swing (see the
+    // next test); fixed seed, measured 4.8 mm (CA) and 2.6 mm (oscillator), bounds with margin.
+    assert!(ca.rms_mm < 6.0, "CA RMS {} mm", ca.rms_mm);
+    assert!(osc.rms_mm < 3.5, "oscillator RMS {} mm", osc.rms_mm);
+    assert!(
+        osc.rms_mm < ca.rms_mm,
+        "oscillator {} vs CA {}",
+        osc.rms_mm,
+        ca.rms_mm
+    );
+}
+
+#[test]
+fn latency_compensation_beats_fusing_at_arrival_time() {
+    let with = run(MotionModel::default(), true, 6.0, 0.0005, fixed_camera);
+    let without = run(MotionModel::default(), false, 6.0, 0.0005, fixed_camera);
+    println!(
+        "latency compensation: RMS {:.2} mm with, {:.2} mm without",
+        with.rms_mm, without.rms_mm
+    );
+    assert!(without.rms_mm > 3.0 * with.rms_mm);
+}
+
+#[test]
+fn moving_camera_uses_pose_at_capture_time() {
+    // Camera slides along x at 1 m/s and yaws: using the pose at arrival would put the target
+    // 33 mm off; the history makes the world estimate independent of camera motion.
+    let moving = |t: f64| {
+        Isometry3::new(
+            Vector3::new(0.2 + 1.0 * t.min(3.0), -0.1, 0.9),
+            Vector3::new(0.0, 0.0, 0.3 * t.sin()),
+        )
+    };
+    let still = run(MotionModel::default(), true, 6.0, 0.0005, fixed_camera);
+    let moved = run(MotionModel::default(), true, 6.0, 0.0005, moving);
+    assert!(
+        (moved.rms_mm - still.rms_mm).abs() < 0.3,
+        "moving camera RMS {} vs fixed {}",
+        moved.rms_mm,
+        still.rms_mm
+    );
+}
+
+#[test]
+fn blind_flags_and_growing_covariance() {
+    let cfg = VsdcConfig {
+        blind_after: 0.1,
+        stop_after: 0.3,
+        ..VsdcConfig::default()
+    };
+    let mut v = Vsdc::new(cfg).unwrap();
+    let mut est = TargetEstimate::default();
+    let pose = Isometry3::identity();
+    let meas = |cap: i64| CameraMeasurement {
+        capture_us: cap,
+        valid: true,
+        position: Vector3::new(1.0, 0.0, 0.5),
+        orientation: None,
+        position_sigma: 0.002,
+    };
+    // One second of good frames.
+    for k in 0..1000i64 {
+        let m = (k % 33 == 0 && k >= 33).then(|| meas(k * DT_US - LATENCY_US));
+        v.step(
+            k * DT_US,
+            &VsdcInputs {
+                camera_pose: pose,
+                measurement: m,
+            },
+            &mut est,
+        );
+    }
+    assert!(!est.blind && !est.stop_approaching);
+    let var0 = est.position_variance.x;
+    // Then invalid frames only (target left the field of view).
+    let mut last_var = var0;
+    let mut blind_at = None;
+    let mut stop_at = None;
+    for k in 1000..1500i64 {
+        let m = (k % 33 == 0).then(|| CameraMeasurement {
+            valid: false,
+            ..meas(k * DT_US - LATENCY_US)
+        });
+        v.step(
+            k * DT_US,
+            &VsdcInputs {
+                camera_pose: pose,
+                measurement: m,
+            },
+            &mut est,
+        );
+        assert!(
+            est.position_variance.x >= last_var,
+            "covariance must grow while blind"
+        );
+        last_var = est.position_variance.x;
+        if est.blind && blind_at.is_none() {
+            blind_at = Some(est.time_since_measurement);
+        }
+        if est.stop_approaching && stop_at.is_none() {
+            stop_at = Some(est.time_since_measurement);
+        }
+    }
+    assert!(last_var > 10.0 * var0);
+    assert!((blind_at.unwrap() - 0.1).abs() < 0.0015, "{blind_at:?}");
+    assert!((stop_at.unwrap() - 0.3).abs() < 0.0015, "{stop_at:?}");
+    assert!(v.counters().invalid >= 15);
+    // The estimate is still finite and near the last position (target was still).
+    assert!((est.position - Vector3::new(1.0, 0.0, 0.5)).norm() < 0.01);
+    // A frame from before the ring window is refused, not fused.
+    v.step(
+        1500 * DT_US,
+        &VsdcInputs {
+            camera_pose: pose,
+            measurement: Some(meas(0)),
+        },
+        &mut est,
+    );
+    assert_eq!(est.outcome, MeasurementOutcome::OutOfWindow);
+    assert!(est.stop_approaching);
+}
+
+#[test]
+fn horizon_prediction_extrapolates_constant_velocity() {
+    let mut v = Vsdc::new(VsdcConfig::default()).unwrap();
+    let mut est = TargetEstimate::default();
+    let truth = |t: f64| Vector3::new(0.5 + 0.2 * t, -0.1 * t, 1.0);
+    for k in 0..3000i64 {
+        let now = k * DT_US;
+        let m = (k % 33 == 0 && k >= 33).then(|| {
+            let cap = now - LATENCY_US;
+            CameraMeasurement {
+                capture_us: cap,
+                valid: true,
+                position: truth(cap as f64 * 1e-6),
+                orientation: None,
+                position_sigma: 0.001,
+            }
+        });
+        v.step(
+            now,
+            &VsdcInputs {
+                camera_pose: Isometry3::identity(),
+                measurement: m,
+            },
+            &mut est,
+        );
+    }
+    let mut pred = [PredictedPoint::default(); 33];
+    v.predict_horizon(&mut pred);
+    let t_end = 2.999 + 0.033;
+    assert!(
+        (pred[32].position - truth(t_end)).norm() < 1e-3,
+        "{:?}",
+        pred[32]
+    );
+    assert!((pred[32].velocity - Vector3::new(0.2, -0.1, 0.0)).norm() < 1e-2);
+    // Each step moves by v * dt.
+    let step = (pred[1].position - pred[0].position) / 0.001;
+    assert!((step - Vector3::new(0.2, -0.1, 0.0)).norm() < 1e-2);
+}
+
+#[test]
+fn orientation_converges_to_a_rotating_target() {
+    let mut v = Vsdc::new(VsdcConfig::default()).unwrap();
+    let mut est = TargetEstimate::default();
+    let w = Vector3::new(0.0, 0.0, 0.5); // rad/s about world z
+    let rot = |t: f64| UnitQuaternion::from_scaled_axis(w * t);
+    let cam = Isometry3::new(Vector3::new(0.1, 0.0, 1.0), Vector3::new(0.2, 0.0, 0.0));
+    for k in 0..5000i64 {
+        let now = k * DT_US;
+        let m = (k % 33 == 0 && k >= 33).then(|| {
+            let cap = now - LATENCY_US;
+            CameraMeasurement {
+                capture_us: cap,
+                valid: true,
+                position: Vector3::new(0.0, 0.0, 0.5),
+                orientation: Some(cam.rotation.inverse() * rot(cap as f64 * 1e-6)),
+                position_sigma: 0.001,
+            }
+        });
+        v.step(
+            now,
+            &VsdcInputs {
+                camera_pose: cam,
+                measurement: m,
+            },
+            &mut est,
+        );
+    }
+    let err = est.orientation.angle_to(&rot(4.999));
+    assert!(err < 2e-3, "orientation error {err} rad");
+    assert!(
+        (est.angular_velocity - w).norm() < 0.01,
+        "{}",
+        est.angular_velocity
+    );
+}
+
+#[test]
+fn config_errors_name_the_field() {
+    let bad = VsdcConfig {
+        stop_after: 0.05,
+        ..VsdcConfig::default()
+    };
+    assert_eq!(Vsdc::new(bad).unwrap_err().field, "vsdc.stop_after");
+    let bad = VsdcConfig {
+        dt: f64::NAN,
+        ..VsdcConfig::default()
+    };
+    assert_eq!(bad.validate().unwrap_err().field, "vsdc.dt");
+    let bad = VsdcConfig {
+        model: MotionModel::DampedOscillator {
+            omega: [1.0, -1.0, 1.0],
+            zeta: [0.0; 3],
+            center_psd: 1.0,
+            accel_psd: 1.0,
+        },
+        ..VsdcConfig::default()
+    };
+    assert_eq!(bad.validate().unwrap_err().field, "vsdc.model.omega");
+    let parsed: Result<VsdcConfig, _> = toml::from_str("dt = 0.001\nbogus = 1\n");
+    assert!(parsed.unwrap_err().to_string().contains("bogus"));
+}
