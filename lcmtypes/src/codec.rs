@@ -42,7 +42,11 @@ pub enum EncodeError {
     /// The caller's buffer holds fewer bytes than the message needs.
     BufferTooSmall { needed: usize, available: usize },
     /// A length field does not match the length of an array it sizes.
-    LengthMismatch { field: &'static str, declared: i64, actual: usize },
+    LengthMismatch {
+        field: &'static str,
+        declared: i64,
+        actual: usize,
+    },
     /// A string is not ASCII or contains a NUL byte.
     InvalidString { field: &'static str },
 }
@@ -70,8 +74,15 @@ impl fmt::Display for EncodeError {
             Self::BufferTooSmall { needed, available } => {
                 write!(f, "buffer too small: need {needed} bytes, have {available}")
             }
-            Self::LengthMismatch { field, declared, actual } => {
-                write!(f, "length field for `{field}` says {declared} but the array has {actual}")
+            Self::LengthMismatch {
+                field,
+                declared,
+                actual,
+            } => {
+                write!(
+                    f,
+                    "length field for `{field}` says {declared} but the array has {actual}"
+                )
             }
             Self::InvalidString { field } => write!(f, "string `{field}` is not NUL-free ASCII"),
         }
@@ -82,11 +93,16 @@ impl fmt::Display for DecodeError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::WrongFingerprint { expected, found } => {
-                write!(f, "wrong fingerprint: expected {expected:#018x}, found {found:#018x}")
+                write!(
+                    f,
+                    "wrong fingerprint: expected {expected:#018x}, found {found:#018x}"
+                )
             }
             Self::Truncated { field } => write!(f, "buffer ends inside `{field}`"),
             Self::TrailingBytes { count } => write!(f, "{count} bytes after the last field"),
-            Self::InvalidLength { field, value } => write!(f, "invalid length {value} for `{field}`"),
+            Self::InvalidLength { field, value } => {
+                write!(f, "invalid length {value} for `{field}`")
+            }
             Self::InvalidString { field } => write!(f, "invalid string in `{field}`"),
             Self::InvalidBool { field, value } => write!(f, "invalid boolean {value} in `{field}`"),
         }
