@@ -40,15 +40,41 @@ impl<'a> Writer<'a> {
     }
 }
 
+/// Deepest nesting of a recursive type that decoding accepts, so that a hostile buffer
+/// cannot overflow the stack. Deeper input is reported as `DecodeError::InvalidLength`
+/// with `value` = the depth.
+pub const MAX_DEPTH: usize = 64;
+
 /// Cursor over a received buffer. Every read is bounds-checked.
 pub struct Reader<'a> {
     buf: &'a [u8],
     pos: usize,
+    depth: usize,
 }
 
 impl<'a> Reader<'a> {
     pub fn new(buf: &'a [u8]) -> Self {
-        Reader { buf, pos: 0 }
+        Reader {
+            buf,
+            pos: 0,
+            depth: 0,
+        }
+    }
+
+    /// Called by recursive types on entry; fails beyond [`MAX_DEPTH`].
+    pub fn enter(&mut self, field: &'static str) -> Result<(), DecodeError> {
+        self.depth += 1;
+        if self.depth > MAX_DEPTH {
+            return Err(DecodeError::InvalidLength {
+                field,
+                value: self.depth as i64,
+            });
+        }
+        Ok(())
+    }
+
+    pub fn leave(&mut self) {
+        self.depth = self.depth.saturating_sub(1);
     }
 
     /// Bytes not yet read.
@@ -367,6 +393,7 @@ pub fn decode_message_into<M: Message + Field>(m: &mut M, buf: &[u8]) -> Result<
 #[derive(Debug, Clone)]
 pub struct Gen {
     state: u64,
+    depth: usize,
     /// Upper bound (inclusive) for variable array lengths and string lengths.
     pub max_len: usize,
 }
@@ -376,6 +403,7 @@ impl Gen {
         // Max 100 keeps every length representable in int8_t.
         Gen {
             state: (seed ^ 0x9e37_79b9_7f4a_7c15) | 1,
+            depth: 0,
             max_len: max_len.min(100),
         }
     }
@@ -387,9 +415,22 @@ impl Gen {
         self.state.wrapping_mul(0x2545_f491_4f6c_dd1d)
     }
 
-    /// A length in `0..=max_len`.
+    /// A length in `0..=max_len`; 0 below three levels of a recursive type, so that
+    /// sampled trees stay finite.
     pub fn length(&mut self) -> usize {
+        if self.depth > 3 {
+            return 0;
+        }
         (self.next_u64() % (self.max_len as u64 + 1)) as usize
+    }
+
+    /// Entering and leaving a recursive type (generated code).
+    pub fn enter(&mut self) {
+        self.depth += 1;
+    }
+
+    pub fn leave(&mut self) {
+        self.depth = self.depth.saturating_sub(1);
     }
 
     /// A length for a length member, in its own integer type.

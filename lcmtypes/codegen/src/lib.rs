@@ -94,6 +94,9 @@ pub struct TypeInfo<'a> {
     pub fingerprint: u64,
     /// Smallest encoded size of the body (no fingerprint), with every variable array empty.
     pub min_len: usize,
+    /// The type can contain itself (through variable arrays), so decoding it must bound
+    /// the nesting depth.
+    pub recursive: bool,
 }
 
 impl Package {
@@ -147,7 +150,7 @@ impl Package {
                             "unknown type `{}` (not a primitive or a struct of package `{name}`)",
                             m.ty
                         );
-                        return Err(Error::at(&f.path, m.line, m.col, msg));
+                        return Err(Error::at(&f.path, m.ty_line, m.ty_col, msg));
                     }
                     rust::check_member_name(&f.path, m)?;
                 }
@@ -199,6 +202,7 @@ impl Package {
                     fingerprint: hash::fingerprint(&s.name, &map),
                     // Checked in `new`.
                     min_len: min_len(s, &map, &mut Vec::new()).unwrap_or(0),
+                    recursive: reaches(&s.name, &s.name, &map, &mut Vec::new()),
                 });
             }
         }
@@ -253,6 +257,28 @@ fn min_len<'a>(
     }
     path.pop();
     Ok(total)
+}
+
+/// Whether `from`'s members lead to `target`.
+fn reaches<'a>(
+    from: &'a str,
+    target: &str,
+    map: &HashMap<&str, &'a Struct>,
+    seen: &mut Vec<&'a str>,
+) -> bool {
+    let Some(s) = map.get(from) else { return false };
+    for m in &s.members {
+        if m.ty == target {
+            return true;
+        }
+        if !seen.contains(&m.ty.as_str()) {
+            seen.push(&m.ty);
+            if reaches(&m.ty, target, map, seen) {
+                return true;
+            }
+        }
+    }
+    false
 }
 
 /// Reads and parses `.lcm` files; directories are expanded to their `*.lcm` files, sorted.

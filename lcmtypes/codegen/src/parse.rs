@@ -52,8 +52,12 @@ pub struct Member {
     /// Primitive name, or the short name of a struct of the same package.
     pub ty: String,
     pub dims: Vec<Dim>,
+    /// Position of the member name.
     pub line: usize,
     pub col: usize,
+    /// Position of the type name.
+    pub ty_line: usize,
+    pub ty_col: usize,
     pub doc: Vec<String>,
 }
 
@@ -569,6 +573,11 @@ fn parse_members(
                         ));
                     }
                 }
+            } else if !is_ident(&w) {
+                let msg = format!(
+                    "array size `{w}` must be a positive integer or an earlier integer member"
+                );
+                return Err(p.err(d.line, d.col, msg));
             } else {
                 let Some(len_member) = s.members.iter().find(|m| m.name == w) else {
                     let why = if s.consts.iter().any(|k| k.name == w) {
@@ -593,6 +602,8 @@ fn parse_members(
             dims,
             line: l,
             col: c,
+            ty_line: tl,
+            ty_col: tc,
             doc: std::mem::take(&mut doc),
         });
         p.last_item_line = t.line;

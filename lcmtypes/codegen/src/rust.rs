@@ -349,6 +349,9 @@ fn emit_field_impl(out: &mut String, t: &TypeInfo<'_>) {
     let _ = writeln!(out, "        _field: &'static str,");
     let _ = writeln!(out, "        _dims: &[usize],");
     let _ = writeln!(out, "    ) -> Result<(), DecodeError> {{");
+    if t.recursive {
+        let _ = writeln!(out, "        r.enter(_field)?;");
+    }
     for m in &s.members {
         let f = format!("\"{}.{}\"", s.name, m.name);
         let id = ident(&m.name);
@@ -363,6 +366,9 @@ fn emit_field_impl(out: &mut String, t: &TypeInfo<'_>) {
             let _ = writeln!(out, "        let dims = [{}];", lens.join(", "));
             let _ = writeln!(out, "        self.{id}.decode_field_into(r, {f}, &dims)?;");
         }
+    }
+    if t.recursive {
+        let _ = writeln!(out, "        r.leave();");
     }
     let _ = writeln!(out, "        Ok(())");
     let _ = writeln!(out, "    }}");
@@ -379,6 +385,9 @@ fn emit_sample_impl(out: &mut String, t: &TypeInfo<'_>) {
         out,
         "    fn sample({g}: &mut rt::Gen, _dims: &[usize]) -> Self {{"
     );
+    if t.recursive {
+        let _ = writeln!(out, "        g.enter();");
+    }
     for m in &s.members {
         let local = format!("f_{}", m.name);
         if used_as_len.contains(&m.name.as_str()) {
@@ -394,6 +403,9 @@ fn emit_sample_impl(out: &mut String, t: &TypeInfo<'_>) {
                 lens.join(", ")
             );
         }
+    }
+    if t.recursive {
+        let _ = writeln!(out, "        g.leave();");
     }
     if s.members.is_empty() {
         let _ = writeln!(out, "        Self {{}}");
