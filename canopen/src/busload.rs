@@ -147,7 +147,7 @@ impl BusLayout {
             return Err(BusLoadError::Invalid("cycle_hz"));
         }
         match self.bitrate {
-            Bitrate::Classic { nominal } if nominal == 0 => {
+            Bitrate::Classic { nominal: 0 } => {
                 return Err(BusLoadError::Invalid("nominal bitrate"));
             }
             Bitrate::Fd { nominal, data, .. } if nominal == 0 || data == 0 => {

@@ -1,0 +1,115 @@
+//! Running a host process tree with a hard timeout and no orphans.
+//!
+//! The child is made leader of a new process group; everything it forks (UML's helper and
+//! guest processes, `unshare`'s child) stays in that group unless it moves itself, so one
+//! `kill(-pgid, SIGKILL)` ends the whole tree, on timeout and again after a normal exit to
+//! catch stragglers.
+
+use std::os::unix::process::CommandExt;
+use std::process::{Child, Command, ExitStatus};
+use std::thread::sleep;
+use std::time::{Duration, Instant};
+
+use crate::{Error, Result};
+
+pub(crate) enum Ended {
+    Exited(ExitStatus),
+    TimedOut,
+}
+
+/// Kills the child's process group when dropped (also on panic in the caller).
+struct Group(Child);
+
+impl Drop for Group {
+    fn drop(&mut self) {
+        let pgid = self.0.id();
+        kill_group(pgid);
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+        // SIGKILL is delivered asynchronously; give the members a moment to die so that the
+        // caller can rely on a dead tree when this returns.
+        let deadline = Instant::now() + Duration::from_secs(2);
+        while !live_group_members(pgid).is_empty() && Instant::now() < deadline {
+            kill_group(pgid);
+            sleep(Duration::from_millis(5));
+        }
+    }
+}
+
+fn kill_group(pgid: u32) {
+    if let Ok(pgid) = libc::pid_t::try_from(pgid) {
+        // SAFETY: plain syscall; a negative pid names the process group we created.
+        unsafe {
+            libc::kill(-pgid, libc::SIGKILL);
+        }
+    }
+}
+
+/// Spawns `cmd` in a new process group and waits at most `timeout` for it.
+pub(crate) fn run_with_timeout(mut cmd: Command, what: &str, timeout: Duration) -> Result<Ended> {
+    cmd.process_group(0);
+    let child = cmd
+        .spawn()
+        .map_err(|e| Error::io(format!("starting {what}"), e))?;
+    let mut group = Group(child);
+    let deadline = Instant::now() + timeout;
+    loop {
+        match group.0.try_wait() {
+            Ok(Some(st)) => return Ok(Ended::Exited(st)),
+            Ok(None) if Instant::now() >= deadline => return Ok(Ended::TimedOut),
+            Ok(None) => sleep(Duration::from_millis(5)),
+            Err(e) => return Err(Error::io(format!("waiting for {what}"), e)),
+        }
+    }
+    // `group` drops here on every path: the whole tree is killed and reaped.
+}
+
+/// Live (not zombie) processes of process group `pgid`, from `/proc/<pid>/stat`.
+pub(crate) fn live_group_members(pgid: u32) -> Vec<u32> {
+    let mut live = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else {
+            continue;
+        };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else {
+            continue;
+        };
+        // After the parenthesised command name: state ppid pgrp ...
+        let Some((_, rest)) = stat.rsplit_once(')') else {
+            continue;
+        };
+        let mut f = rest.split_whitespace();
+        let state = f.next().unwrap_or("Z");
+        let pgrp = f.nth(1).and_then(|s| s.parse::<u32>().ok());
+        if pgrp == Some(pgid) && state != "Z" && state != "X" {
+            live.push(pid);
+        }
+    }
+    live
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timeout_kills_the_whole_group() {
+        let dir = tempfile::tempdir().unwrap();
+        let pidfile = dir.path().join("pid");
+        let mut cmd = Command::new("/bin/sh");
+        // A background grandchild that would outlive a plain kill of the shell.
+        cmd.arg("-c").arg(format!(
+            "sleep 30 & echo $$ > {}; wait",
+            pidfile.display()
+        ));
+        let ended = run_with_timeout(cmd, "sleeper", Duration::from_millis(300)).unwrap();
+        assert!(matches!(ended, Ended::TimedOut));
+        let pgid: u32 = std::fs::read_to_string(&pidfile)
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        let live = live_group_members(pgid);
+        assert!(live.is_empty(), "group {pgid} survived the timeout: {live:?}");
+    }
+}
