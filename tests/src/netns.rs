@@ -25,8 +25,7 @@ use crate::shell::{BASE_ENV, run_lines};
 use crate::{Cmd, Error, Output, Result};
 
 /// Shell lines that give a fresh namespace working loopback multicast.
-pub(crate) const LO_MULTICAST_SETUP: &str =
-    "ip link set lo up && ip route add 224.0.0.0/4 dev lo";
+pub(crate) const LO_MULTICAST_SETUP: &str = "ip link set lo up && ip route add 224.0.0.0/4 dev lo";
 
 fn unshare() -> Command {
     let mut c = Command::new("unshare");

@@ -98,10 +98,8 @@ mod tests {
         let pidfile = dir.path().join("pid");
         let mut cmd = Command::new("/bin/sh");
         // A background grandchild that would outlive a plain kill of the shell.
-        cmd.arg("-c").arg(format!(
-            "sleep 30 & echo $$ > {}; wait",
-            pidfile.display()
-        ));
+        cmd.arg("-c")
+            .arg(format!("sleep 30 & echo $$ > {}; wait", pidfile.display()));
         let ended = run_with_timeout(cmd, "sleeper", Duration::from_millis(300)).unwrap();
         assert!(matches!(ended, Ended::TimedOut));
         let pgid: u32 = std::fs::read_to_string(&pidfile)
@@ -110,6 +108,9 @@ mod tests {
             .parse()
             .unwrap();
         let live = live_group_members(pgid);
-        assert!(live.is_empty(), "group {pgid} survived the timeout: {live:?}");
+        assert!(
+            live.is_empty(),
+            "group {pgid} survived the timeout: {live:?}"
+        );
     }
 }

@@ -84,7 +84,10 @@ impl RunDir {
             Err(_) => None,
         };
         let Some(status) = status else {
-            let detail = format!("no valid 'status' file; end of {log}:\n{}", self.tail(log, 3000));
+            let detail = format!(
+                "no valid 'status' file; end of {log}:\n{}",
+                self.tail(log, 3000)
+            );
             return Err(Error::NoStatus {
                 env,
                 detail,

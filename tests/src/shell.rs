@@ -9,7 +9,10 @@ use crate::Cmd;
 
 /// Environment every harness command starts from (see [`Cmd`]).
 pub(crate) const BASE_ENV: &[(&str, &str)] = &[
-    ("PATH", "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"),
+    (
+        "PATH",
+        "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+    ),
     ("HOME", "/root"),
     ("RUST_BACKTRACE", "1"),
 ];

@@ -49,7 +49,11 @@ fn classic_frames_round_trip_with_socketcan_and_can_utils() {
     assert_eq!(field(lines[1], "sent"), Some("300"), "{out}");
     assert_eq!(field(lines[1], "received"), Some("300"), "{out}");
     assert_eq!(field(lines[1], "mismatches"), Some("0"), "{out}");
-    assert!(lines[2].ends_with(" vcan0 123#DEADBEEF"), "candump saw {:?}", lines[2]);
+    assert!(
+        lines[2].ends_with(" vcan0 123#DEADBEEF"),
+        "candump saw {:?}",
+        lines[2]
+    );
     assert_eq!(lines[3], "vcan0 1ABCDEF0#0102030405060708");
 }
 
@@ -57,6 +61,7 @@ fn classic_frames_round_trip_with_socketcan_and_can_utils() {
 fn fd_frames_round_trip_with_mtu_72() {
     let env = vcan(one_iface(true));
     let p = q(PROBE);
+    let fd_frame = format!("181##1{}", "A5".repeat(64));
     let script = format!(
         "set -e
         cat /sys/class/net/vcan0/mtu
@@ -67,8 +72,7 @@ fn fd_frames_round_trip_with_mtu_72() {
         while [ ! -e $d/ready ]; do sleep 0.01; done
         cansend vcan0 {fd_frame}
         wait $pid
-        rm -r $d",
-        fd_frame = format!("181##1{}", "A5".repeat(64)),
+        rm -r $d"
     );
     let out = run_ok(&env, &Cmd::shell(&script), "fd");
     let lines: Vec<&str> = out.lines().collect();
@@ -77,7 +81,7 @@ fn fd_frames_round_trip_with_mtu_72() {
     assert_eq!(field(lines[1], "fd"), Some("1"), "{out}");
     assert_eq!(field(lines[1], "received"), Some("160"), "{out}");
     assert_eq!(field(lines[1], "mismatches"), Some("0"), "{out}");
-    assert_eq!(lines[2], format!("vcan0 181##1{}", "A5".repeat(64)));
+    assert_eq!(lines[2], format!("vcan0 {fd_frame}"));
 }
 
 #[test]
@@ -87,7 +91,11 @@ fn classic_interface_refuses_fd_frames() {
     let out = env
         .run(&Cmd::new(PROBE).args(["roundtrip", "--iface", "vcan0", "--count", "1", "--fd"]))
         .unwrap_or_else(|e| panic!("{e}"));
-    assert!(!out.success(), "FD frame accepted on mtu 16: {}", out.stdout_str());
+    assert!(
+        !out.success(),
+        "FD frame accepted on mtu 16: {}",
+        out.stdout_str()
+    );
     assert!(out.stderr_str().contains("write"), "{}", out.stderr_str());
 }
 
@@ -148,7 +156,10 @@ fn hard_timeout_kills_the_whole_machine() {
         Err(Error::Timeout { dir, .. }) => {
             let dir = dir.to_string_lossy().into_owned();
             let left = processes_mentioning(&dir);
-            assert!(left.is_empty(), "processes left after the timeout: {left:?}");
+            assert!(
+                left.is_empty(),
+                "processes left after the timeout: {left:?}"
+            );
             std::fs::remove_dir_all(&dir).ok();
         }
         other => panic!("expected a timeout, got {other:?}"),

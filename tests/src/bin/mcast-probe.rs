@@ -92,7 +92,10 @@ fn run(a: &Args) -> Result<String, String> {
         return Ok(format!("mcast-probe send group={dest} sent={}", a.count));
     };
     let got = receive(&rx, a.count);
-    let line = format!("mcast-probe group={dest} expected={} received={got}", a.count);
+    let line = format!(
+        "mcast-probe group={dest} expected={} received={got}",
+        a.count
+    );
     if got == a.count { Ok(line) } else { Err(line) }
 }
 

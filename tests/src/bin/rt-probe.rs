@@ -68,10 +68,7 @@ fn run(a: &Args) -> Result<String, String> {
         let p = libc::sched_param { sched_priority: 50 };
         // SAFETY: valid sched_param for the calling thread.
         if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } != 0 {
-            return Err(format!(
-                "SCHED_FIFO: {}",
-                std::io::Error::last_os_error()
-            ));
+            return Err(format!("SCHED_FIFO: {}", std::io::Error::last_os_error()));
         }
     }
     let period = i64::from(a.period_us) * 1000;

@@ -203,7 +203,8 @@ fn isolate(ifaces: &[String]) -> Res<()> {
     for (k, s) in tx.iter().enumerate() {
         let id = StandardId::new(0x700 + k as u16).ok_or("bad id")?;
         let f = CanFrame::new(id, &[k as u8]).ok_or("bad frame")?;
-        s.write_frame(&f).map_err(|e| format!("{}: write: {e}", ifaces[k]))?;
+        s.write_frame(&f)
+            .map_err(|e| format!("{}: write: {e}", ifaces[k]))?;
     }
     let (mut own, mut foreign) = (0u32, 0u32);
     for (k, s) in rx.iter().enumerate() {
@@ -242,20 +243,26 @@ fn parse_hex(s: &str) -> Res<Vec<u8>> {
 
 /// Parses cansend notation: `<id>#<data>` (classic) or `<id>##<flags><data>` (FD).
 fn parse_frame(s: &str) -> Res<CanAnyFrame> {
-    let (id_s, rest) = s.split_once('#').ok_or(format!("{s:?}: want <id>#<data>"))?;
+    let (id_s, rest) = s
+        .split_once('#')
+        .ok_or(format!("{s:?}: want <id>#<data>"))?;
     if !id_s.is_ascii() || !rest.is_ascii() {
         return Err(format!("{s:?}: not ASCII"));
     }
     let raw = u32::from_str_radix(id_s, 16).map_err(|e| format!("{s:?}: id: {e}"))?;
     let id: Id = if id_s.len() > 3 {
-        ExtendedId::new(raw).ok_or(format!("{s:?}: id too large"))?.into()
+        ExtendedId::new(raw)
+            .ok_or(format!("{s:?}: id too large"))?
+            .into()
     } else {
         StandardId::new(raw as u16)
             .ok_or(format!("{s:?}: standard id above 0x7FF"))?
             .into()
     };
     if let Some(fd) = rest.strip_prefix('#') {
-        let flags = fd.get(..1).ok_or(format!("{s:?}: FD flags digit missing"))?;
+        let flags = fd
+            .get(..1)
+            .ok_or(format!("{s:?}: FD flags digit missing"))?;
         let flags = u8::from_str_radix(flags, 16).map_err(|e| format!("{s:?}: flags: {e}"))?;
         let data = parse_hex(&fd[1..])?;
         let mut f = CanFdFrame::new(id, &data).ok_or(format!("{s:?}: bad FD length"))?;
@@ -310,7 +317,9 @@ fn run(args: Args) -> Res<()> {
             for n in 0..count {
                 match recv(&s, deadline)? {
                     Some(f) => println!("{iface} {}", format_frame(&f)),
-                    None => return Err(format!("received {n} of {count} frames in {timeout_ms} ms")),
+                    None => {
+                        return Err(format!("received {n} of {count} frames in {timeout_ms} ms"));
+                    }
                 }
             }
             Ok(())
