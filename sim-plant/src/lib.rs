@@ -2,12 +2,18 @@
 //!
 //! - [`target`]: the swinging workpiece (paper Fig 5) and the planar point beacon (Fig 9).
 //! - [`camera`]: the eye-in-hand stereo / PSD sensor with low rate, latency, noise and FOV.
+//! - [`plant`]: robot physics with flexible joints, friction, saturation and encoders.
+//! - [`command`]: the drives' handling of the torque command stream (reject, hold, time out).
+//! - [`errors`]: deliberate plant-vs-model errors applied to the robot description.
 //! - [`scenario`]: the TOML file that configures a run.
 //!
 //! Architecture invariant: this library does no IO apart from reading a scenario file and
 //! never reads a clock; time is always an argument. Only the `sim-plant` binary talks LCM.
 
 pub mod camera;
+pub mod command;
+pub mod errors;
+pub mod plant;
 pub mod scenario;
 pub mod target;
 

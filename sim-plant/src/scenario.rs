@@ -65,6 +65,14 @@ pub struct PlantConfig {
     /// A command older than this gives zero torque [ms].
     #[serde(default = "default_timeout")]
     pub command_timeout_ms: f64,
+    /// Motor speed at which Coulomb friction reaches 76 % (tanh(1)) of its level [rad/s];
+    /// smooths the sign function so the integrator sees no jump at zero speed.
+    #[serde(default = "default_coulomb_velocity")]
+    pub coulomb_velocity: f64,
+}
+
+fn default_coulomb_velocity() -> f64 {
+    0.5
 }
 
 fn default_substeps() -> u32 {
@@ -85,6 +93,7 @@ impl Default for PlantConfig {
             errors: PlantErrors::default(),
             velocity_filter_hz: default_velocity_filter(),
             command_timeout_ms: default_timeout(),
+            coulomb_velocity: default_coulomb_velocity(),
         }
     }
 }
@@ -251,6 +260,7 @@ impl Scenario {
         }
         positive(p.velocity_filter_hz, "plant.velocity_filter_hz")?;
         positive(p.command_timeout_ms, "plant.command_timeout_ms")?;
+        positive(p.coulomb_velocity, "plant.coulomb_velocity")?;
         if let Some(f) = &p.flex {
             for (i, k) in f.stiffness.iter().enumerate() {
                 positive(*k, &format!("plant.flex.stiffness[{i}]"))?;
