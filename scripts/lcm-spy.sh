@@ -19,7 +19,9 @@ done
 
 command -v java >/dev/null || { echo "lcm-spy.sh: java not found; run scripts/setup.sh" >&2; exit 1; }
 types_jar="$(bash "$root/scripts/build-lcm-jar.sh")"
-cp="/usr/share/java/lcm.jar:/usr/share/java/jchart2d.jar:/usr/share/java/jide-oss.jar:/usr/share/java/xmlgraphics-commons.jar:$types_jar"
+# jchart2d.jar pulls in jide-oss and xmlgraphics-commons through its manifest Class-Path;
+# listing them here would make lcm-spy scan them for LCM types (noisy errors on Java 17).
+cp="/usr/share/java/lcm.jar:/usr/share/java/jchart2d.jar:$types_jar"
 for j in /usr/share/java/lcm.jar /usr/share/java/jchart2d.jar; do
   [ -f "$j" ] || { echo "lcm-spy.sh: $j not found; run scripts/setup.sh" >&2; exit 1; }
 done
