@@ -1,0 +1,1 @@
+//! SocketCAN adapter for the `canopen::CanBus` trait: the only crate that opens CAN sockets.
