@@ -444,7 +444,7 @@ impl Expedited {
 
     /// The indicated bytes (all four if the size was not indicated).
     pub fn bytes(&self) -> &[u8] {
-        &self.data[..self.len.unwrap_or(4) as usize]
+        &self.data[..self.len.unwrap_or(4).clamp(1, 4) as usize]
     }
 
     /// The value, zero-extended.
@@ -541,7 +541,7 @@ impl SdoRequest {
             SdoRequest::Upload { addr } => sdo_bytes(0x40, addr, [0; 4]),
             SdoRequest::Abort { addr, code } => sdo_bytes(0x80, addr, code.0.to_le_bytes()),
             SdoRequest::Unsupported { ccs, addr } | SdoRequest::Invalid { ccs, addr } => {
-                sdo_bytes(ccs << 5, addr, [0; 4])
+                sdo_bytes((ccs & 0x07) << 5, addr, [0; 4])
             }
         };
         frame(node.sdo_rx_id(), &bytes)
@@ -591,7 +591,7 @@ impl SdoResponse {
                 sdo_bytes(expedited_cmd(0x40, &data), addr, p)
             }
             SdoResponse::Abort { addr, code } => sdo_bytes(0x80, addr, code.0.to_le_bytes()),
-            SdoResponse::Unsupported { scs, addr } => sdo_bytes(scs << 5, addr, [0; 4]),
+            SdoResponse::Unsupported { scs, addr } => sdo_bytes((scs & 0x07) << 5, addr, [0; 4]),
         };
         frame(node.sdo_tx_id(), &bytes)
     }

@@ -125,6 +125,9 @@ pub struct Feedback {
     pub node: NodeId,
     /// When the TPDO arrived (the `now` of `handle_frame`).
     pub at: Instant,
+    /// The `now` of the [`DriveMaster::cycle`] whose SYNC this TPDO answers: `at - sync_at`
+    /// is the command-to-feedback round trip.
+    pub sync_at: Instant,
     pub statusword: u16,
     pub state: Option<State>,
     pub torque_permille: i16,
@@ -246,7 +249,9 @@ pub struct DriveMaster {
     armed: bool,
     quick_stop: bool,
     cycles: u64,
+    last_cycle: Instant,
     tx: VecDeque<Frame>,
+    tx_dropped: u64,
     events: VecDeque<MasterEvent>,
     events_dropped: u64,
 }
@@ -385,7 +390,9 @@ impl DriveMaster {
             armed: false,
             quick_stop: false,
             cycles: 0,
+            last_cycle: Instant::ZERO,
             tx: VecDeque::with_capacity(4 * n + 16),
+            tx_dropped: 0,
             events: VecDeque::with_capacity(EVENTS),
             events_dropped: 0,
         })
@@ -481,7 +488,7 @@ impl DriveMaster {
     }
 
     /// One control cycle: an RPDO1 per operational drive, then SYNC.
-    pub fn cycle(&mut self, _now: Instant) {
+    pub fn cycle(&mut self, now: Instant) {
         let mut any = false;
         for i in 0..self.drives.len() {
             let d = &mut self.drives[i];
@@ -515,6 +522,7 @@ impl DriveMaster {
         if any {
             self.push_tx(Sync { counter: None }.encode());
             self.cycles += 1;
+            self.last_cycle = now;
         }
     }
 
@@ -552,6 +560,10 @@ impl DriveMaster {
             .get(drive)
             .and_then(|d| d.last_hb)
             .map(|t| now.micros_since(t))
+    }
+    /// Frames lost because the caller did not drain [`poll_transmit`](Self::poll_transmit).
+    pub fn tx_dropped(&self) -> u64 {
+        self.tx_dropped
     }
     /// Events lost because the caller did not poll (bounded queue).
     pub fn events_dropped(&self) -> u64 {
@@ -664,6 +676,8 @@ impl DriveMaster {
         // Sized for one cycle plus boot traffic; never grows.
         if self.tx.len() < self.tx.capacity() {
             self.tx.push_back(f);
+        } else {
+            self.tx_dropped += 1;
         }
     }
 
@@ -818,6 +832,7 @@ impl DriveMaster {
             drive: i,
             node,
             at: now,
+            sync_at: self.last_cycle,
             statusword: t.statusword,
             state,
             torque_permille: t.torque_actual,
