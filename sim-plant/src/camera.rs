@@ -46,7 +46,7 @@ pub struct CameraConfig {
     /// Standard deviation of orientation noise per rotation-vector axis [rad].
     #[serde(default)]
     pub orientation_sigma: f64,
-    /// Standard deviation of PSD image-point noise per axis [m on the detector].
+    /// Standard deviation of PSD image-point noise per axis [normalised image units].
     #[serde(default)]
     pub image_sigma: f64,
     /// Probability that a captured frame is lost and never published.
@@ -61,9 +61,6 @@ pub struct CameraConfig {
     /// Farthest range [m].
     #[serde(default = "default_max_range")]
     pub max_range: f64,
-    /// PSD focal length [m]: image point = f * (x/z, y/z).
-    #[serde(default = "default_focal")]
-    pub focal_length: f64,
     /// URDF link carrying the camera (eye-in-hand); absent means the last link.
     #[serde(default)]
     pub link: Option<String>,
@@ -88,9 +85,6 @@ fn default_fov() -> f64 {
 fn default_max_range() -> f64 {
     5.0
 }
-fn default_focal() -> f64 {
-    0.01
-}
 
 impl Default for CameraConfig {
     fn default() -> Self {
@@ -105,7 +99,6 @@ impl Default for CameraConfig {
             fov_half_angle_deg: default_fov(),
             min_range: 0.0,
             max_range: default_max_range(),
-            focal_length: default_focal(),
             link: None,
             mount_xyz: [0.0; 3],
             mount_rpy: [0.0; 3],
@@ -142,7 +135,6 @@ impl CameraConfig {
         if self.max_range <= self.min_range {
             return Err(ConfigError::new(f("max_range"), "must exceed min_range"));
         }
-        positive(self.focal_length, &f("focal_length"))?;
         crate::target::finite_all(&self.mount_xyz, &f("mount_xyz"))?;
         crate::target::finite_all(&self.mount_rpy, &f("mount_rpy"))
     }
@@ -191,7 +183,7 @@ pub struct CameraMeasurement {
     pub position: Vector3<f64>,
     /// Target orientation in the camera frame (stereo; identity for PSD or when invalid).
     pub orientation: UnitQuaternion<f64>,
-    /// Image-plane position f*(x/z, y/z) [m] (PSD; zero for stereo or when invalid).
+    /// Normalised image-plane position (x/z, y/z) (PSD; zero for stereo or when invalid).
     pub image_point: [f64; 2],
     /// Noise levels the sensor claims (position, or image for PSD) [m].
     pub position_sigma: f64,
@@ -329,10 +321,7 @@ impl Camera {
                     m.orientation = rel.rotation * UnitQuaternion::from_scaled_axis(dr);
                 }
                 MeasurementKind::PsdPoint => {
-                    m.image_point = [
-                        c.focal_length * p.x / p.z + di[0],
-                        c.focal_length * p.y / p.z + di[1],
-                    ];
+                    m.image_point = [p.x / p.z + di[0], p.y / p.z + di[1]];
                     m.position_sigma = c.image_sigma;
                     m.orientation_sigma = 0.0;
                 }
@@ -518,7 +507,6 @@ mod tests {
     fn psd_reports_projected_image_point() {
         let cfg = CameraConfig {
             kind: MeasurementKind::PsdPoint,
-            focal_length: 0.02,
             ..CameraConfig::default()
         };
         let mut cam = Camera::new(cfg, 1).unwrap();
@@ -530,8 +518,8 @@ mod tests {
         let m = cam.poll_measurement(33_000).unwrap();
         assert!(m.valid);
         assert_eq!(m.kind, MeasurementKind::PsdPoint);
-        assert!((m.image_point[0] - 0.001).abs() < 1e-15);
-        assert!((m.image_point[1] + 0.002).abs() < 1e-15);
+        assert!((m.image_point[0] - 0.05).abs() < 1e-15);
+        assert!((m.image_point[1] + 0.1).abs() < 1e-15);
         assert_eq!(m.position, Vector3::zeros());
     }
 

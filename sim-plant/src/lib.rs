@@ -6,15 +6,21 @@
 //! - [`command`]: the drives' handling of the torque command stream (reject, hold, time out).
 //! - [`errors`]: deliberate plant-vs-model errors applied to the robot description.
 //! - [`scenario`]: the TOML file that configures a run.
+//! - [`edge`] (feature `lcm`): LCM messages in and out of the cell, used by the binary.
+//! - [`sim`]: the whole cell (plant, drives, arming, target, camera) stepped at 1 kHz, no IO.
 //!
 //! Architecture invariant: this library does no IO apart from reading a scenario file and
-//! never reads a clock; time is always an argument. Only the `sim-plant` binary talks LCM.
+//! never reads a clock; time is always an argument. Only [`edge`] (behind the `lcm` feature,
+//! for the `sim-plant` binary) talks LCM.
 
 pub mod camera;
 pub mod command;
+#[cfg(feature = "lcm")]
+pub mod edge;
 pub mod errors;
 pub mod plant;
 pub mod scenario;
+pub mod sim;
 pub mod target;
 
 /// A configuration value that is out of range; `field` is its dotted path (e.g.

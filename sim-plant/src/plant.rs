@@ -183,7 +183,12 @@ impl Plant {
                 (true, f.stiffness.clone(), f.damping.clone())
             }
         };
-        for (field, v) in [("initial.q", &initial.q), ("initial.qd", &initial.qd)] {
+        for (field, v) in [
+            ("initial.q", &initial.q),
+            ("initial.qd", &initial.qd),
+            ("plant.viscous_friction", &cfg.viscous_friction),
+            ("plant.coulomb_friction", &cfg.coulomb_friction),
+        ] {
             if !v.is_empty() && v.len() != n {
                 return Err(ConfigError::new(
                     field,
@@ -199,11 +204,17 @@ impl Plant {
             substeps: cfg.substeps.max(1),
             viscous: joints
                 .iter()
-                .map(|j| j.drive.viscous_friction * fric)
+                .enumerate()
+                .map(|(i, j)| {
+                    (j.drive.viscous_friction + cfg.viscous_friction.get(i).unwrap_or(&0.0)) * fric
+                })
                 .collect(),
             coulomb: joints
                 .iter()
-                .map(|j| j.drive.coulomb_friction * fric)
+                .enumerate()
+                .map(|(i, j)| {
+                    (j.drive.coulomb_friction + cfg.coulomb_friction.get(i).unwrap_or(&0.0)) * fric
+                })
                 .collect(),
             coulomb_velocity: cfg.coulomb_velocity,
             tau_limit: joints.iter().map(|j| j.drive.torque_limit).collect(),

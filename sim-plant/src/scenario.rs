@@ -59,6 +59,13 @@ pub struct PlantConfig {
     /// Deliberate differences from the nominal model.
     #[serde(default)]
     pub errors: PlantErrors,
+    /// Viscous friction the plant adds to the drive file's, per joint, motor side [Nm s/rad];
+    /// empty means none. The controller's model does not know it.
+    #[serde(default)]
+    pub viscous_friction: Vec<f64>,
+    /// Coulomb friction the plant adds to the drive file's, per joint, motor side [Nm].
+    #[serde(default)]
+    pub coulomb_friction: Vec<f64>,
     /// Cut-off of the drive's first-order velocity filter on encoder differences [Hz].
     #[serde(default = "default_velocity_filter")]
     pub velocity_filter_hz: f64,
@@ -91,6 +98,8 @@ impl Default for PlantConfig {
             substeps: default_substeps(),
             flex: None,
             errors: PlantErrors::default(),
+            viscous_friction: Vec::new(),
+            coulomb_friction: Vec::new(),
             velocity_filter_hz: default_velocity_filter(),
             command_timeout_ms: default_timeout(),
             coulomb_velocity: default_coulomb_velocity(),
@@ -261,6 +270,19 @@ impl Scenario {
         positive(p.velocity_filter_hz, "plant.velocity_filter_hz")?;
         positive(p.command_timeout_ms, "plant.command_timeout_ms")?;
         positive(p.coulomb_velocity, "plant.coulomb_velocity")?;
+        for (name, v) in [
+            ("viscous_friction", &p.viscous_friction),
+            ("coulomb_friction", &p.coulomb_friction),
+        ] {
+            for (i, x) in v.iter().enumerate() {
+                if !(x.is_finite() && *x >= 0.0) {
+                    return Err(ConfigError::new(
+                        format!("plant.{name}[{i}]"),
+                        "must be finite and >= 0",
+                    ));
+                }
+            }
+        }
         if let Some(f) = &p.flex {
             for (i, k) in f.stiffness.iter().enumerate() {
                 positive(*k, &format!("plant.flex.stiffness[{i}]"))?;

@@ -24,6 +24,8 @@ pub struct TargetTruth {
     pub pose: Isometry3<f64>,
     /// Linear velocity of the grasp point [m/s].
     pub linear_velocity: Vector3<f64>,
+    /// Linear acceleration of the grasp point [m/s^2].
+    pub linear_acceleration: Vector3<f64>,
     /// Angular velocity of the target frame [rad/s].
     pub angular_velocity: Vector3<f64>,
 }
@@ -163,9 +165,11 @@ impl SwingingTarget {
         // Target frame origin hangs at -L along the rotated z; the grasp point rides with it.
         let arm = rot * (Vector3::new(0.0, 0.0, -c.length) + Vector3::from(c.grasp_offset));
         let omega = Vector3::new(self.theta_dot, 0.0, 0.0);
+        let alpha = Vector3::new(self.accel(self.theta, self.theta_dot), 0.0, 0.0);
         TargetTruth {
             pose: Isometry3::from_parts(Translation3::from(pivot + arm), rot),
             linear_velocity: Vector3::from(c.conveyor_velocity) + omega.cross(&arm),
+            linear_acceleration: alpha.cross(&arm) + omega.cross(&omega.cross(&arm)),
             angular_velocity: omega,
         }
     }
@@ -292,11 +296,13 @@ impl Beacon {
         Ok(Self { cfg, perimeter })
     }
 
-    /// Position and velocity in the plane at time `t` [s].
-    pub fn planar(&self, t: f64) -> (Vector2<f64>, Vector2<f64>) {
+    /// Position, velocity and acceleration in the plane at time `t` [s].
+    pub fn planar(&self, t: f64) -> (Vector2<f64>, Vector2<f64>, Vector2<f64>) {
         use std::f64::consts::TAU;
         match &self.cfg.path {
-            BeaconPath::Fixed { point } => (Vector2::from(*point), Vector2::zeros()),
+            BeaconPath::Fixed { point } => {
+                (Vector2::from(*point), Vector2::zeros(), Vector2::zeros())
+            }
             BeaconPath::Circle {
                 center,
                 radius,
@@ -309,6 +315,7 @@ impl Beacon {
                 (
                     Vector2::from(*center) + *radius * Vector2::new(c, s),
                     radius * w * Vector2::new(-s, c),
+                    -radius * w * w * Vector2::new(c, s),
                 )
             }
             BeaconPath::Segment { from, to, period } => {
@@ -317,7 +324,8 @@ impl Beacon {
                 // 0 at `from`, 1 at `to`, starting at `from` with zero velocity.
                 let u = 0.5 * (1.0 - (w * t).cos());
                 let du = 0.5 * w * (w * t).sin();
-                (a + (b - a) * u, (b - a) * du)
+                let ddu = 0.5 * w * w * (w * t).cos();
+                (a + (b - a) * u, (b - a) * du, (b - a) * ddu)
             }
             BeaconPath::Waypoints { points, speed } => {
                 let mut s = (speed * t).rem_euclid(self.perimeter);
@@ -327,21 +335,22 @@ impl Beacon {
                     let len = (b - a).norm();
                     if len > 0.0 && (s < len || i + 1 == points.len()) {
                         let dir = (b - a) / len;
-                        return (a + dir * s.min(len), dir * *speed);
+                        return (a + dir * s.min(len), dir * *speed, Vector2::zeros());
                     }
                     s -= len;
                 }
-                (Vector2::from(points[0]), Vector2::zeros())
+                (Vector2::from(points[0]), Vector2::zeros(), Vector2::zeros())
             }
         }
     }
 
     /// Ground truth at time `t`: a point, so the orientation is the identity.
     pub fn truth(&self, t: f64) -> TargetTruth {
-        let (p, v) = self.planar(t);
+        let (p, v, a) = self.planar(t);
         TargetTruth {
             pose: Isometry3::translation(p.x, p.y, self.cfg.height),
             linear_velocity: Vector3::new(v.x, v.y, 0.0),
+            linear_acceleration: Vector3::new(a.x, a.y, 0.0),
             angular_velocity: Vector3::zeros(),
         }
     }
@@ -489,6 +498,9 @@ mod tests {
         let fd = (p1 - p0) / dt;
         let v_mid = 0.5 * (tr.linear_velocity + t.truth().linear_velocity);
         assert!((fd - v_mid).norm() < 1e-6, "{fd} vs {v_mid}");
+        let fa = (t.truth().linear_velocity - tr.linear_velocity) / dt;
+        let a_mid = 0.5 * (tr.linear_acceleration + t.truth().linear_acceleration);
+        assert!((fa - a_mid).norm() < 1e-5, "{fa} vs {a_mid}");
         // Motion stays in the y-z plane apart from the conveyor (which here is along y).
         assert!((p1.x - 1.6).abs() < 1e-15);
     }
@@ -547,7 +559,7 @@ mod tests {
         })
         .unwrap();
         // 3 s at 0.5 m/s = 1.5 m: halfway up the second edge.
-        let (p, v) = square.planar(3.0);
+        let (p, v, _) = square.planar(3.0);
         assert!((p - Vector2::new(1.0, 0.5)).norm() < 1e-12, "{p}");
         assert!((v - Vector2::new(0.0, 0.5)).norm() < 1e-12);
         // Loops after the 4 m perimeter.

@@ -1,0 +1,64 @@
+//! The shipped scenarios load, build and see their target at the start.
+
+use std::path::Path;
+
+use sim_plant::scenario::Scenario;
+use sim_plant::sim::Simulation;
+
+fn shipped(name: &str) -> Simulation {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(name);
+    let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+    Simulation::from_scenario(&s).unwrap_or_else(|e| panic!("{name}: {e}"))
+}
+
+/// Target position in the camera frame now.
+fn target_in_camera(sim: &mut Simulation) -> nalgebra::Vector3<f64> {
+    let cam = sim.camera_pose();
+    (cam.inverse() * sim.truth().pose).translation.vector
+}
+
+#[test]
+fn m16ib_swinging_target_is_in_front_and_in_view() {
+    let mut sim = shipped("m16ib_swinging.toml");
+    assert_eq!(sim.plant().nv(), 6);
+    assert!(sim.plant().is_flexible());
+    let p = target_in_camera(&mut sim);
+    let cam = sim.camera_pose();
+    eprintln!(
+        "target in camera frame: {:?}; camera at {:?}, z axis {:?}; target {:?}",
+        p.as_slice(),
+        cam.translation.vector.as_slice(),
+        (cam.rotation * nalgebra::Vector3::z()).as_slice(),
+        sim.truth().pose.translation.vector.as_slice()
+    );
+    // In front of the lens, within the 35 deg cone and 3 m range.
+    assert!(p.z > 0.2 && p.norm() < 3.0, "{p}");
+    assert!((p.x.hypot(p.y) / p.z).atan().to_degrees() < 35.0, "{p}");
+    let truth = sim.truth().pose.translation.vector;
+    assert!(truth.x > 0.8, "target not in front of the robot: {truth}");
+    // The first frame arrives 33 ms later and is valid.
+    for _ in 0..33 {
+        sim.step();
+    }
+    let m = sim.poll_camera().expect("first frame due at 33 ms");
+    assert!(m.valid);
+    assert_eq!((m.capture_utime, m.publish_utime), (0, 33_000));
+}
+
+#[test]
+fn planar_beacon_is_above_the_psd() {
+    let mut sim = shipped("planar2dof_beacon.toml");
+    assert_eq!(sim.plant().nv(), 2);
+    assert!(!sim.plant().is_flexible());
+    let p = target_in_camera(&mut sim);
+    eprintln!("beacon in PSD frame: {p}");
+    assert!(p.z > 0.3, "{p}");
+    for _ in 0..33 {
+        sim.step();
+    }
+    let m = sim.poll_camera().expect("first frame");
+    assert!(m.valid);
+    assert!(m.image_point[0].abs() < 1.0 && m.image_point[1].abs() < 1.0);
+}
