@@ -315,6 +315,7 @@ impl<T: Field> Field for Vec<T> {
         for e in self.iter_mut() {
             e.decode_field_into(r, field, rest)?;
         }
+        self.reserve(n - self.len());
         while self.len() < n {
             let mut e = T::zero();
             e.decode_field_into(r, field, rest)?;

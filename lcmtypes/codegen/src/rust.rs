@@ -110,7 +110,8 @@ fn default_expr(m: &Member) -> String {
 fn doc(out: &mut String, indent: &str, lines: &[String]) {
     for l in lines {
         for part in l.lines() {
-            let part = part.trim_end();
+            // `[us]`, `[rad]`: units, not intra-doc links.
+            let part = part.trim_end().replace('[', "\\[").replace(']', "\\]");
             if part.is_empty() {
                 let _ = writeln!(out, "{indent}///");
             } else {
