@@ -9,7 +9,9 @@
  * The shim bounces those two requests through a full-size buffer: GET copies the first
  * iov_len bytes back; SET reads the tracee's current full state, overlays the caller's bytes
  * and header bits for the features that fit in the caller's buffer, and writes the full size.
- * Every other ptrace request goes to libc unchanged.
+ * Every other ptrace request goes to libc unchanged. The bounce buffer remembers whose stopped
+ * state it holds, so the usual GET ... SET pair of one guest trap costs no third call; any
+ * request that resumes that tracee forgets it.
  */
 #define _GNU_SOURCE
 #include <cpuid.h>
@@ -30,6 +32,9 @@ typedef long (*ptrace_fn)(int, pid_t, void *, void *);
 
 /* UML calls ptrace from one host thread; a static buffer keeps 11 KB off its small stacks. */
 static unsigned char full[XSTATE_MAX] __attribute__((aligned(64)));
+/* Tracee whose current state `full` holds (0: none), and its size. */
+static pid_t full_pid;
+static size_t full_len;
 
 static ptrace_fn real_ptrace(void) {
     static ptrace_fn fn;
@@ -55,9 +60,29 @@ static uint64_t features_within(size_t len) {
 
 static long get_full(pid_t pid, size_t *got) {
     struct iovec iov = {full, sizeof full};
+    full_pid = 0;
     long r = real_ptrace()(PTRACE_GETREGSET, pid, (void *)(uintptr_t)NT_X86_XSTATE, &iov);
     *got = iov.iov_len;
+    if (r == 0) {
+        full_pid = pid;
+        full_len = iov.iov_len;
+    }
     return r;
+}
+
+static int resumes(int request) {
+    switch (request) {
+    case PTRACE_CONT:
+    case PTRACE_SYSCALL:
+    case PTRACE_SINGLESTEP:
+    case PTRACE_SYSEMU:
+    case PTRACE_SYSEMU_SINGLESTEP:
+    case PTRACE_DETACH:
+    case PTRACE_KILL:
+        return 1;
+    default:
+        return 0;
+    }
 }
 
 long ptrace(enum __ptrace_request request, ...) {
@@ -82,12 +107,16 @@ long ptrace(enum __ptrace_request request, ...) {
     }
     if (xstate && request == PTRACE_SETREGSET) {
         struct iovec *iov = data;
-        size_t got;
-        long r = get_full(pid, &got);
-        if (r != 0)
-            return r;
-        if (iov->iov_len >= got || iov->iov_len < XSTATE_BV_OFFSET + 8)
+        size_t got = full_len;
+        if (full_pid != pid) {
+            long r = get_full(pid, &got);
+            if (r != 0)
+                return r;
+        }
+        if (iov->iov_len >= got || iov->iov_len < XSTATE_BV_OFFSET + 8) {
+            full_pid = 0;
             return real_ptrace()(request, pid, addr, data);
+        }
         uint64_t own = features_within(iov->iov_len), theirs, cur;
         memcpy(&cur, full + XSTATE_BV_OFFSET, 8);
         memcpy(&theirs, (unsigned char *)iov->iov_base + XSTATE_BV_OFFSET, 8);
@@ -95,7 +124,12 @@ long ptrace(enum __ptrace_request request, ...) {
         uint64_t bv = (theirs & own) | (cur & ~own);
         memcpy(full + XSTATE_BV_OFFSET, &bv, 8);
         struct iovec whole = {full, got};
-        return real_ptrace()(request, pid, addr, &whole);
+        long r = real_ptrace()(request, pid, addr, &whole);
+        if (r != 0)
+            full_pid = 0;
+        return r;
     }
+    if (resumes(request) && pid == full_pid)
+        full_pid = 0;
     return real_ptrace()(request, pid, addr, data);
 }

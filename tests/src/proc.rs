@@ -45,6 +45,24 @@ fn kill_group(pgid: u32) {
     }
 }
 
+/// Makes `cmd` start under SCHED_FIFO at `priority` (children inherit it); spawning fails with
+/// the OS error when the caller may not do that (needs root or CAP_SYS_NICE / RLIMIT_RTPRIO).
+pub(crate) fn set_fifo(cmd: &mut Command, priority: u8) {
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
+    // SAFETY: the closure only makes one async-signal-safe syscall between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+}
+
 /// Spawns `cmd` in a new process group and waits at most `timeout` for it.
 pub(crate) fn run_with_timeout(mut cmd: Command, what: &str, timeout: Duration) -> Result<Ended> {
     cmd.process_group(0);

@@ -52,7 +52,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::netns::LO_MULTICAST_SETUP;
-use crate::proc::{Ended, run_with_timeout};
+use crate::proc::{Ended, run_with_timeout, set_fifo};
 use crate::rundir::RunDir;
 use crate::shell::{quote, run_lines};
 use crate::{Cmd, Error, Output, Result};
@@ -96,6 +96,10 @@ pub struct VcanOptions {
     pub mem_mib: u32,
     /// Hard limit for one run, boot included; the whole process tree is killed at it.
     pub timeout: Duration,
+    /// Run the machine (the UML kernel and guest, or natively the command) under host
+    /// SCHED_FIFO at this priority, for timing tests on a busy host. `None`: normal scheduling.
+    /// Needs root or CAP_SYS_NICE; the kernel's RT throttling (95 % by default) still applies.
+    pub rt_priority: Option<u8>,
     pub backend: Backend,
 }
 
@@ -106,6 +110,7 @@ impl Default for VcanOptions {
             fd: false,
             mem_mib: 384,
             timeout: Duration::from_secs(60),
+            rt_priority: None,
             backend: Backend::Auto,
         }
     }
@@ -160,6 +165,11 @@ fn validate(opts: &VcanOptions) -> Result<()> {
     }
     if !(64..=4096).contains(&opts.mem_mib) {
         return bad("mem_mib", format!("{} not in 64..=4096", opts.mem_mib));
+    }
+    if let Some(p) = opts.rt_priority
+        && !(1..=99).contains(&p)
+    {
+        return bad("rt_priority", format!("{p} not in 1..=99"));
     }
     if opts.timeout.is_zero() {
         return bad("timeout", "must be positive".into());
@@ -376,6 +386,9 @@ impl VcanEnv {
                     .stdin(Stdio::null())
                     .stdout(log.try_clone().map_err(|e| Error::io("guest.log", e))?)
                     .stderr(log);
+                if let Some(p) = self.opts.rt_priority {
+                    set_fifo(&mut c, p);
+                }
                 let ended = run_with_timeout(c, "unshare --net", self.opts.timeout)?;
                 (ended, "native vcan namespace", "guest.log")
             }
@@ -415,6 +428,9 @@ impl VcanEnv {
                     .stderr(console);
                 if let Some((_, so)) = shim {
                     c.env("LD_PRELOAD", so);
+                }
+                if let Some(p) = self.opts.rt_priority {
+                    set_fifo(&mut c, p);
                 }
                 let ended = run_with_timeout(c, "linux.uml", self.opts.timeout)?;
                 (ended, "UML guest", "console.log")

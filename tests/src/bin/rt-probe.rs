@@ -3,11 +3,13 @@
 //! Each cycle sleeps with `clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, deadline)` and
 //! records lateness = wake-up time - deadline. Deadlines advance by exactly one period, so an
 //! overrun shows up as lateness of the next cycles instead of being hidden. All samples go into
-//! a vector allocated before the loop. Prints one parseable line:
+//! a vector allocated and touched before the loop, and memory is locked. Prints one parseable line:
 //!
 //! `rt-probe cycles=5000 period_us=1000 limit_us=1000 on_time=0.99980 p50_us=61.2 p99_us=130.4 max_us=1520.0`
 //!
-//! where `on_time` is the fraction of cycles whose lateness is at most `limit_us`.
+//! (followed by `late_cycles=`, `first_late_s=`, `last_late_s=`: how many cycles were late and
+//! when the first and last of them happened, -1 when none), where `on_time` is the fraction
+//! of cycles whose lateness is at most `limit_us`.
 
 use std::process::ExitCode;
 
@@ -73,9 +75,12 @@ fn run(a: &Args) -> Result<String, String> {
     }
     let period = i64::from(a.period_us) * 1000;
     let cycles = ((a.seconds * 1e9) / period as f64).round().max(1.0) as usize;
-    let mut late = Vec::with_capacity(cycles);
+    // Touched up front: a page fault inside the loop costs a trip through the UML kernel.
+    let mut late = vec![0i64; cycles];
+    // SAFETY: plain syscall; failure (no privilege) only means pages may be paged out.
+    unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
     let mut deadline = to_ns(&now()) + period;
-    for _ in 0..cycles {
+    for slot in late.iter_mut() {
         let ts = from_ns(deadline);
         loop {
             // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
@@ -93,20 +98,27 @@ fn run(a: &Args) -> Result<String, String> {
                 e => return Err(format!("clock_nanosleep: errno {e}")),
             }
         }
-        late.push(to_ns(&now()) - deadline);
+        *slot = to_ns(&now()) - deadline;
         deadline += period;
     }
-    late.sort_unstable();
     let limit = i64::from(a.limit_us) * 1000;
-    let on_time = late.iter().filter(|&&l| l <= limit).count() as f64 / cycles as f64;
+    // When the late cycles happened (seconds into the run): start-up transient or steady.
+    let late_at = |i: usize| i as f64 * period as f64 / 1e9;
+    let first_late = late.iter().position(|&l| l > limit).map(late_at);
+    let last_late = late.iter().rposition(|&l| l > limit).map(late_at);
+    let late_cycles = late.iter().filter(|&&l| l > limit).count();
+    late.sort_unstable();
+    let on_time = 1.0 - late_cycles as f64 / cycles as f64;
     let us = |ns: i64| ns as f64 / 1000.0;
     Ok(format!(
-        "rt-probe cycles={cycles} period_us={} limit_us={} on_time={on_time:.5} p50_us={:.1} p99_us={:.1} max_us={:.1}",
+        "rt-probe cycles={cycles} period_us={} limit_us={} on_time={on_time:.5} p50_us={:.1} p99_us={:.1} max_us={:.1} late_cycles={late_cycles} first_late_s={:.3} last_late_s={:.3}",
         a.period_us,
         a.limit_us,
         us(quantile(&late, 0.5)),
         us(quantile(&late, 0.99)),
         us(*late.last().unwrap_or(&0)),
+        first_late.unwrap_or(-1.0),
+        last_late.unwrap_or(-1.0),
     ))
 }
 
