@@ -1054,6 +1054,128 @@ mod tests {
         assert_eq!((tpdo.id(), tpdo.len()), (0x181, 8));
     }
 
+    fn start_with_cycle(d: &mut VirtualDrive) {
+        let w = |index, sub, v, n| SdoRequest::Download {
+            addr: Address { index, sub },
+            data: Expedited::from_value(v, n),
+        };
+        assert!(matches!(
+            sdo(d, w(0x1006, 0, 1000, 4)),
+            SdoResponse::DownloadAck { .. }
+        ));
+        assert!(matches!(
+            sdo(d, w(0x6060, 0, 10, 1)),
+            SdoResponse::DownloadAck { .. }
+        ));
+        d.handle_frame(
+            Instant::ZERO,
+            &Nmt {
+                command: NmtCommand::Start,
+                target: 1,
+            }
+            .encode(),
+        );
+    }
+
+    fn rpdo(cw: u16, t: i16) -> Frame {
+        crate::protocol::Rpdo1 {
+            controlword: cw,
+            target_torque: t,
+        }
+        .encode(NodeId::new(1).unwrap(), None)
+    }
+
+    #[test]
+    fn rpdo_latched_until_sync_and_clamped_by_max_torque() {
+        let mut d = drive();
+        d.poll_transmit();
+        start_with_cycle(&mut d);
+        let sync = Sync { counter: None }.encode();
+        for cw in [0x06, 0x07, 0x0F] {
+            d.handle_frame(Instant::ZERO, &rpdo(cw, 0));
+            d.handle_frame(Instant::ZERO, &sync);
+        }
+        assert_eq!(d.state(), State::OperationEnabled);
+        d.handle_frame(Instant::ZERO, &rpdo(0x0F, 2500));
+        assert_eq!(
+            d.applied_torque_permille(),
+            0,
+            "latched, not applied before SYNC"
+        );
+        d.handle_frame(Instant::ZERO, &sync);
+        assert_eq!(
+            d.applied_torque_permille(),
+            1000,
+            "clamped by 0x6072 = 1000"
+        );
+        assert_eq!(d.applied_torque_nm(), 2.0);
+        d.handle_frame(Instant::ZERO, &rpdo(0x0F, -2500));
+        d.handle_frame(Instant::ZERO, &sync);
+        assert_eq!(d.applied_torque_permille(), -1000);
+    }
+
+    #[test]
+    fn short_rpdo_gives_emcy_0x8210_and_is_ignored() {
+        let mut d = drive();
+        d.poll_transmit();
+        start_with_cycle(&mut d);
+        while d.poll_transmit().is_some() {}
+        d.handle_frame(
+            Instant::ZERO,
+            &Frame::new(0x201, &[0x06, 0x00, 0x00]).unwrap(),
+        );
+        let e = Emcy::decode(&d.poll_transmit().unwrap()).unwrap();
+        assert_eq!(e.error_code, 0x8210);
+        d.handle_frame(Instant::ZERO, &Sync { counter: None }.encode());
+        assert_eq!(d.state(), State::SwitchOnDisabled);
+        assert_eq!(d.stats().rpdo_length_errors, 1);
+    }
+
+    #[test]
+    fn tpdo_every_nth_sync_and_asynchronous_rpdo() {
+        let mut d = drive();
+        d.poll_transmit();
+        let w = |index, sub, v, n| SdoRequest::Download {
+            addr: Address { index, sub },
+            data: Expedited::from_value(v, n),
+        };
+        assert!(matches!(
+            sdo(&mut d, w(0x1800, 2, 3, 1)),
+            SdoResponse::DownloadAck { .. }
+        ));
+        assert!(matches!(
+            sdo(&mut d, w(0x1400, 2, 255, 1)),
+            SdoResponse::DownloadAck { .. }
+        ));
+        assert!(matches!(
+            sdo(&mut d, w(0x1400, 2, 250, 1)),
+            SdoResponse::Abort {
+                code: AbortCode::INVALID_VALUE,
+                ..
+            }
+        ));
+        assert!(matches!(
+            sdo(&mut d, w(0x1800, 2, 0, 1)),
+            SdoResponse::Abort {
+                code: AbortCode::TOO_LOW,
+                ..
+            }
+        ));
+        start_with_cycle(&mut d);
+        while d.poll_transmit().is_some() {}
+        // Type 255: applied on receipt, no SYNC needed.
+        d.handle_frame(Instant::ZERO, &rpdo(0x06, 0));
+        assert_eq!(d.state(), State::ReadyToSwitchOn);
+        let mut sent = 0;
+        for _ in 0..9 {
+            d.handle_frame(Instant::ZERO, &Sync { counter: None }.encode());
+            while let Some(f) = d.poll_transmit() {
+                sent += (f.id() == 0x181) as u32;
+            }
+        }
+        assert_eq!(sent, 3, "TPDO type 3: every third SYNC");
+    }
+
     #[test]
     fn config_errors_name_the_field() {
         let mut c = DriveConfig::new(NodeId::new(1).unwrap(), 0);

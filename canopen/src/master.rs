@@ -11,7 +11,7 @@
 //! reports Operation Enabled.
 //!
 //! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat or an unexpected NMT state
-//! quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
+//! (or an error frame) quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
 //! calls [`DriveMaster::fault_reset`] (if a drive is in Fault) and [`DriveMaster::arm`] again.
 
 use crate::Frame;
@@ -115,6 +115,8 @@ pub enum StopCause {
     UnexpectedNmtState(NmtState),
     /// The caller asked for it ([`DriveMaster::quick_stop`]).
     Commanded,
+    /// The controller reported an error frame (class in the frame id).
+    BusError(u16),
 }
 
 /// Feedback of one drive from one TPDO1.
@@ -252,6 +254,7 @@ pub struct DriveMaster {
     last_cycle: Instant,
     tx: VecDeque<Frame>,
     tx_dropped: u64,
+    bus_errors: u64,
     events: VecDeque<MasterEvent>,
     events_dropped: u64,
 }
@@ -393,6 +396,7 @@ impl DriveMaster {
             last_cycle: Instant::ZERO,
             tx: VecDeque::with_capacity(4 * n + 16),
             tx_dropped: 0,
+            bus_errors: 0,
             events: VecDeque::with_capacity(EVENTS),
             events_dropped: 0,
         })
@@ -561,6 +565,26 @@ impl DriveMaster {
             .and_then(|d| d.last_hb)
             .map(|t| now.micros_since(t))
     }
+    /// Error frames seen on this bus.
+    pub fn bus_errors(&self) -> u64 {
+        self.bus_errors
+    }
+    /// The worst-case load of this bus's cyclic traffic at `bitrate`, for a load ceiling check.
+    pub fn bus_layout(&self, bitrate: crate::busload::Bitrate) -> crate::busload::BusLayout {
+        let fd = self.cfg.fd.is_some();
+        crate::busload::BusLayout {
+            bitrate,
+            drives: self.drives.len(),
+            cycle_hz: 1e6 / self.cfg.cycle_us as f64,
+            rpdo_len: Rpdo1::LEN,
+            tpdo_len: if fd {
+                crate::protocol::Tpdo1::LEN_WITH_VELOCITY
+            } else {
+                crate::protocol::Tpdo1::LEN
+            },
+            heartbeat_ms: self.cfg.heartbeat_producer_ms as u32,
+        }
+    }
     /// Frames lost because the caller did not drain [`poll_transmit`](Self::poll_transmit).
     pub fn tx_dropped(&self) -> u64 {
         self.tx_dropped
@@ -638,6 +662,12 @@ impl DriveMaster {
 
     /// Feeds a received frame. Frames of nodes not on this bus are ignored.
     pub fn handle_frame(&mut self, now: Instant, f: &Frame) {
+        if f.is_error() {
+            // Bus errors (error passive, bus-off, ...) may have cost frames of any drive.
+            self.bus_errors += 1;
+            self.trip(None, StopCause::BusError(f.id()));
+            return;
+        }
         if !f.is_data() {
             return;
         }

@@ -658,3 +658,45 @@ fn stopped_drive_ignores_sdo_and_pdo_but_keeps_heartbeat() {
     );
     let _ = Instant::ZERO;
 }
+
+#[test]
+fn error_frame_trips_and_bus_layout_is_checked() {
+    use canopen::busload::{Bitrate, BusLoadError, DEFAULT_CEILING};
+    let mut sim = Sim::new(3);
+    sim.boot_and_arm();
+    sim.take_events();
+    // SocketCAN error class "bus-off" is 0x040.
+    sim.master
+        .handle_frame(sim.now, &Frame::error(0x040, &[0; 8]));
+    sim.pump();
+    assert!(sim.take_events().contains(&MasterEvent::SafetyStop {
+        node: None,
+        cause: StopCause::BusError(0x040)
+    }));
+    assert_eq!(sim.master.bus_errors(), 1);
+    sim.run_ms(1);
+    assert!(sim.drives.iter().all(|d| d.applied_torque_permille() == 0));
+    // Three drives at 1 kHz on 1 Mbit/s classic: 74.7 % worst case, accepted at 80 %.
+    let load = sim
+        .master
+        .bus_layout(Bitrate::CLASSIC_1M)
+        .check(DEFAULT_CEILING)
+        .unwrap();
+    assert!((load - 0.74695).abs() < 1e-9);
+    // Six drives on one classic bus: refused.
+    let six = Sim::new(6);
+    assert!(matches!(
+        six.master
+            .bus_layout(Bitrate::CLASSIC_1M)
+            .check(DEFAULT_CEILING),
+        Err(BusLoadError::AboveCeiling { .. })
+    ));
+    // The same six on CAN FD 1/5 Mbit/s with BRS fit: per 1 ms, SYNC 55 us + 6 x (RPDO
+    // 33 + 74/5 us + TPDO 33 + 114/5 us) = 676.6 us, plus heartbeats 6 x 10/s x 65 us.
+    let fd = six
+        .master
+        .bus_layout(Bitrate::FD_1M_5M)
+        .check(DEFAULT_CEILING)
+        .unwrap();
+    assert!((fd - (0.6766 + 0.0039)).abs() < 1e-9, "{fd}");
+}

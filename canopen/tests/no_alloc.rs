@@ -1,26 +1,38 @@
 //! The 1 kHz path (master cycle, drives answering SYNC, feedback events) never allocates.
-//! One test only: the counting allocator is process-wide.
+//! Only allocations made on the measuring thread count (libtest's own threads allocate too).
 
 mod common;
 
 use canopen::drive::PlantFeedback;
 use canopen::master::MasterEvent;
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::hint::black_box;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    static MEASURING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn count() {
+    if MEASURING.try_with(|m| m.get()).unwrap_or(false) {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(p, l, n) }
     }
 }
@@ -35,7 +47,10 @@ fn cycle_path_does_not_allocate() {
     let mut now = sim.now;
     let common::Sim { master, drives, .. } = &mut sim;
     let mut feedbacks = 0u32;
-    let before = ALLOCS.load(Ordering::Relaxed);
+    // Sanity: the counter sees an allocation on this thread.
+    MEASURING.with(|m| m.set(true));
+    drop(black_box(vec![1u8; 4]));
+    assert_eq!(ALLOCS.swap(0, Ordering::Relaxed), 1);
     for k in 0..1000i32 {
         now = now.add_micros(1000);
         for (i, d) in drives.iter_mut().enumerate() {
@@ -68,7 +83,8 @@ fn cycle_path_does_not_allocate() {
             }
         }
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    MEASURING.with(|m| m.set(false));
+    let allocs = ALLOCS.load(Ordering::Relaxed);
     assert_eq!(feedbacks, 3000, "every SYNC answered by every drive");
     assert_eq!(allocs, 0, "allocations in 1000 cycles");
     // k = 999: 999 % 7 = 5, 0.5 Nm of 2 Nm rated.
