@@ -716,7 +716,7 @@ impl VirtualDrive {
         }
         self.last_sync = Some(now);
         if let Some(f) = self.rpdo_latch.take() {
-            self.apply_rpdo(&f);
+            self.apply_rpdo(now, &f);
         }
         // Stop ramps end at standstill.
         if self.feedback.velocity_counts_per_s.unsigned_abs()
@@ -782,11 +782,11 @@ impl VirtualDrive {
         if self.od.get(self.s.rpdo_type) <= 240 {
             self.rpdo_latch = Some(*f);
         } else {
-            self.apply_rpdo(f);
+            self.apply_rpdo(now, f);
         }
     }
 
-    fn apply_rpdo(&mut self, f: &Frame) {
+    fn apply_rpdo(&mut self, now: Instant, f: &Frame) {
         let map = self.rpdo;
         let d = f.data();
         let mut at = 0;
@@ -803,29 +803,28 @@ impl VirtualDrive {
         if mode == 0 || mode == MODE_CST as i64 {
             self.od.set(self.s.mode_display, mode);
         }
-        self.process_controlword();
+        self.process_controlword(now);
     }
 
-    fn process_controlword(&mut self) {
+    fn process_controlword(&mut self, now: Instant) {
         let cw = self.od.get(self.s.controlword) as u16;
         let qs = self.od.get(self.s.qs_option);
         let before = self.psm.state();
         if let Some(t) = self.psm.on_controlword(cw, qs) {
             if t.1 == State::QuickStopActive {
-                self.stop_since = self.last_sync;
+                self.stop_since = Some(now);
             }
             if before == State::Fault {
-                self.clear_fault();
+                self.clear_fault(now);
             }
             self.on_transition(t);
         }
     }
 
-    fn clear_fault(&mut self) {
+    fn clear_fault(&mut self, now: Instant) {
         self.od.set(self.s.error_code, 0);
         self.od.set(self.s.error_register, 0);
-        // "Error reset" EMCY; `now` is only used for delay injection, the last SYNC is close.
-        let now = self.last_sync.unwrap_or(Instant::ZERO);
+        // "Error reset / no error" EMCY tells the host the fault is gone.
         self.send_emcy(now, emcy_code::NO_ERROR);
     }
 
@@ -909,7 +908,7 @@ impl VirtualDrive {
         }
         self.od.set(slot, value);
         match idx {
-            obj::CONTROLWORD => self.process_controlword(),
+            obj::CONTROLWORD => self.process_controlword(now),
             obj::MODES_OF_OPERATION => {
                 self.od.set(self.s.mode_display, value);
                 if value != MODE_CST as i64 {

@@ -1,8 +1,8 @@
 //! [`DriveMaster`]: the host-side CiA 402 core for one bus, used by the bridge.
 //!
 //! Boot: NMT reset node, wait for the boot-up messages, configure each drive by SDO (rated
-//! torque check, mode 10, max torque, cycle period, heartbeat, PDO mapping and transmission
-//! type 1), NMT start. The power state machine is walked to Operation Enabled only after
+//! torque check, mode 10 and its read-back from 0x6061, max torque, cycle period, heartbeat,
+//! PDO mapping and transmission type 1), NMT start once every drive is configured. The power state machine is walked to Operation Enabled only after
 //! [`DriveMaster::arm`], one step per cycle through the controlword in RPDO1.
 //!
 //! Cycle ([`DriveMaster::cycle`]): one RPDO1 per drive (controlword + target torque in per
@@ -101,9 +101,23 @@ pub enum Phase {
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum ConfigFailure {
     BootTimeout,
-    SdoAbort { addr: Address, code: AbortCode },
-    SdoTimeout { addr: Address },
-    RatedTorqueMismatch { expected_mnm: u32, drive_mnm: u32 },
+    SdoAbort {
+        addr: Address,
+        code: AbortCode,
+    },
+    SdoTimeout {
+        addr: Address,
+    },
+    RatedTorqueMismatch {
+        expected_mnm: u32,
+        drive_mnm: u32,
+    },
+    /// A read-back after a write gave another value (e.g. 0x6061 is not 10).
+    ReadBack {
+        addr: Address,
+        expected: u32,
+        got: u32,
+    },
 }
 
 /// Why the safety latch tripped.
@@ -222,6 +236,8 @@ pub struct TorqueOutcome {
 enum Step {
     CheckRated,
     Write(Address, u32, u8),
+    /// Read back and compare.
+    Expect(Address, u32),
 }
 
 struct DriveCtx {
@@ -277,6 +293,7 @@ fn steps_for(s: &DriveSetup, cfg: &MasterConfig) -> Vec<Step> {
     let mut v = vec![
         Step::CheckRated,
         w(obj::MODES_OF_OPERATION, 0, MODE_CST as u8 as u32, 1),
+        Step::Expect(a(obj::MODES_DISPLAY, 0), MODE_CST as u8 as u32),
         w(obj::MAX_TORQUE, 0, s.max_torque_permille as u32, 2),
         w(0x1006, 0, cfg.cycle_us, 4),
         w(0x1017, 0, cfg.heartbeat_producer_ms as u32, 2),
@@ -794,6 +811,22 @@ impl DriveMaster {
                     self.next_step(now, i);
                 }
             }
+            (SdoOutcome::Read { addr, data }, Some(Step::Expect(_, expected))) => {
+                if data.value() != expected {
+                    let got = data.value();
+                    self.fail(
+                        i,
+                        ConfigFailure::ReadBack {
+                            addr,
+                            expected,
+                            got,
+                        },
+                    );
+                } else {
+                    self.drives[i].step += 1;
+                    self.next_step(now, i);
+                }
+            }
             (SdoOutcome::Written { .. }, Some(Step::Write(..))) => {
                 self.drives[i].step += 1;
                 self.next_step(now, i);
@@ -806,6 +839,7 @@ impl DriveMaster {
         let d = &mut self.drives[i];
         let frame = match d.steps.get(d.step).copied() {
             Some(Step::CheckRated) => d.sdo.read(now, a(obj::RATED_TORQUE, 0)),
+            Some(Step::Expect(addr, _)) => d.sdo.read(now, addr),
             Some(Step::Write(addr, v, len)) => {
                 d.sdo.write(now, addr, Expedited::from_value(v, len))
             }
