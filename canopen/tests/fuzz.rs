@@ -127,6 +127,13 @@ fn arb_op() -> impl Strategy<Value = Op> {
     ]
 }
 
+fn fuzz_cases(default: u32) -> u32 {
+    std::env::var("CANOPEN_FUZZ_CASES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(default)
+}
+
 fn check_invariants(sim: &Sim) {
     for d in &sim.drives {
         let od = d.od();
@@ -144,7 +151,7 @@ fn check_invariants(sim: &Sim) {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 256, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: fuzz_cases(256), failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn decoders_never_panic(f in arb_frame()) {
@@ -236,7 +243,8 @@ proptest! {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, ..ProptestConfig::default() })]
+    // CANOPEN_FUZZ_CASES raises the case count for a longer soak.
+    #![proptest_config(ProptestConfig { cases: fuzz_cases(96), failure_persistence: None, ..ProptestConfig::default() })]
 
     #[test]
     fn master_and_drives_survive_arbitrary_sequences(ops in prop::collection::vec(arb_op(), 1..120)) {

@@ -700,3 +700,33 @@ fn error_frame_trips_and_bus_layout_is_checked() {
         .unwrap();
     assert!((fd - (0.6766 + 0.0039)).abs() < 1e-9, "{fd}");
 }
+
+#[test]
+fn master_config_errors_name_the_field() {
+    use canopen::master::{DriveMaster, DriveSetup, MasterConfig};
+    let setup = |n| DriveSetup {
+        node: node(n),
+        rated_torque_mnm: 1000,
+        max_torque_permille: 1000,
+        counts_per_rev: 4096,
+    };
+    let err = |cfg: MasterConfig| DriveMaster::new(cfg).err().unwrap().to_string();
+    assert!(err(MasterConfig::new(vec![])).contains("`drives`"));
+    let e = err(MasterConfig::new(vec![setup(1), setup(2), setup(1)]));
+    assert!(
+        e.contains("drive 2 (node 1)") && e.contains("used twice"),
+        "{e}"
+    );
+    let mut c = MasterConfig::new(vec![setup(1)]);
+    c.heartbeat_timeout_us = 100_000;
+    assert!(err(c).contains("heartbeat_timeout_us"));
+    let mut c = MasterConfig::new(vec![setup(1)]);
+    c.cycle_us = 0;
+    assert!(err(c).contains("cycle_us"));
+    let mut bad = setup(3);
+    bad.counts_per_rev = 0;
+    assert!(err(MasterConfig::new(vec![bad])).contains("counts_per_rev"));
+    let mut bad = setup(3);
+    bad.rated_torque_mnm = 0;
+    assert!(err(MasterConfig::new(vec![bad])).contains("rated_torque_mnm"));
+}
