@@ -43,8 +43,15 @@ static ptrace_fn real_ptrace(void) {
     return fn;
 }
 
-/* Bit mask of the XSAVE features whose standard-format area lies within the first len bytes. */
+/*
+ * Bit mask of the XSAVE features whose standard-format area lies within the first len bytes.
+ * Cached: CPUID traps to the hypervisor in a VM, and 60 of them per guest trap cost ~300 us.
+ */
 static uint64_t features_within(size_t len) {
+    static size_t cached_len;
+    static uint64_t cached_mask;
+    if (len == cached_len)
+        return cached_mask;
     uint64_t mask = 0;
     if (len >= 512)
         mask |= 3; /* x87 and SSE live in the legacy area */
@@ -55,6 +62,8 @@ static uint64_t features_within(size_t len) {
         if (eax != 0 && (ecx & 1) == 0 && (size_t)ebx + eax <= len)
             mask |= 1ull << i;
     }
+    cached_len = len;
+    cached_mask = mask;
     return mask;
 }
 

@@ -31,6 +31,16 @@
 //! and preloads it into UML; it bounces those two ptrace calls through a full-size buffer. UML
 //! still context-switches only the x87/SSE/AVX part, so guest commands get
 //! `GLIBC_TUNABLES=glibc.cpu.hwcaps=-AVX512F,...` to keep glibc's string functions on AVX2.
+//! The shim must not execute CPUID per call: in a VM each CPUID traps to the hypervisor, and
+//! doing it per guest syscall made boots take 5-8 s and the 1 kHz loop's median lateness 320 us
+//! (now ~2 s and ~110 us).
+//!
+//! # Timing
+//!
+//! A guest boot up to the command's start takes 1.5-3 s here (2 vCPUs, shared with builds;
+//! [`RunTimes::setup`]). Guest syscalls and page faults go through ptrace, so a 1 kHz
+//! `clock_nanosleep` loop sees ~110 us median lateness; under host load, set
+//! [`VcanOptions::rt_priority`] so the UML processes preempt the host's ordinary tasks.
 //!
 //! # Logs and debugging a failing guest
 //!
@@ -101,6 +111,8 @@ pub struct VcanOptions {
     /// Needs root or CAP_SYS_NICE; the kernel's RT throttling (95 % by default) still applies.
     pub rt_priority: Option<u8>,
     pub backend: Backend,
+    /// UML kernel binary; `None`: `$HIL_UML_KERNEL`, else `/usr/bin/linux.uml`, `/usr/bin/linux`.
+    pub uml_kernel: Option<PathBuf>,
 }
 
 impl Default for VcanOptions {
@@ -112,6 +124,7 @@ impl Default for VcanOptions {
             timeout: Duration::from_secs(60),
             rt_priority: None,
             backend: Backend::Auto,
+            uml_kernel: None,
         }
     }
 }
@@ -209,14 +222,16 @@ pub fn host_has_vcan() -> bool {
     )
 }
 
-fn find_kernel() -> Result<PathBuf> {
-    if let Some(p) = std::env::var_os("HIL_UML_KERNEL") {
-        let p = PathBuf::from(p);
+fn find_kernel(given: Option<&Path>) -> Result<PathBuf> {
+    let given = given
+        .map(|p| (p.to_path_buf(), "uml_kernel"))
+        .or_else(|| std::env::var_os("HIL_UML_KERNEL").map(|p| (p.into(), "HIL_UML_KERNEL")));
+    if let Some((p, source)) = given {
         return if p.is_file() {
             Ok(p)
         } else {
             Err(Error::Unavailable {
-                reason: format!("HIL_UML_KERNEL={} is not a file", p.display()),
+                reason: format!("{source} {} is not a file", p.display()),
             })
         };
     }
@@ -310,8 +325,8 @@ fn build_shim() -> Result<(tempfile::TempDir, PathBuf)> {
     Ok((dir, so))
 }
 
-fn uml_kind() -> Result<Kind> {
-    let kernel = find_kernel()?;
+fn uml_kind(given: Option<&Path>) -> Result<Kind> {
+    let kernel = find_kernel(given)?;
     let modules = find_modules(&kernel_version(&kernel)?)?;
     let shim = if host_xstate_bytes() > UML_XSTATE_BYTES {
         Some(build_shim()?)
@@ -337,9 +352,9 @@ impl VcanEnv {
                         .into(),
                 });
             }
-            Backend::Uml => uml_kind()?,
+            Backend::Uml => uml_kind(opts.uml_kernel.as_deref())?,
             Backend::Auto if host_has_vcan() => Kind::Native,
-            Backend::Auto => uml_kind()?,
+            Backend::Auto => uml_kind(opts.uml_kernel.as_deref())?,
         };
         Ok(Self { opts, kind })
     }
@@ -582,6 +597,34 @@ mod tests {
                 Err(Error::InvalidOption { field: f, .. }) => assert_eq!(f, field),
                 other => panic!("expected InvalidOption({field}), got {other:?}"),
             }
+        }
+    }
+
+    #[test]
+    fn missing_backends_give_an_error_naming_setup_sh() {
+        let no_kernel = VcanEnv::new(VcanOptions {
+            backend: Backend::Uml,
+            uml_kernel: Some("/nonexistent/linux.uml".into()),
+            ..Default::default()
+        });
+        match no_kernel {
+            Err(e @ Error::Unavailable { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("scripts/setup.sh"), "{msg}");
+                assert!(msg.contains("/nonexistent/linux.uml"), "{msg}");
+            }
+            other => panic!("expected Unavailable, got {other:?}"),
+        }
+        let native = VcanEnv::new(VcanOptions {
+            backend: Backend::Native,
+            ..Default::default()
+        });
+        match (host_has_vcan(), native) {
+            (true, Ok(env)) => assert_eq!(env.backend_name(), "native"),
+            (false, Err(e @ Error::Unavailable { .. })) => {
+                assert!(e.to_string().contains("scripts/setup.sh"), "{e}")
+            }
+            (has, other) => panic!("host_has_vcan={has} but native gave {other:?}"),
         }
     }
 

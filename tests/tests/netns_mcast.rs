@@ -57,22 +57,26 @@ fn the_std_command_form_carries_multicast_too() {
 
 #[test]
 fn a_sender_in_another_namespace_is_not_heard() {
-    // Receiver in one namespace, sender in a second: the receiver must get nothing.
+    // Receiver in this namespace, sender in a nested fresh one: the receiver must get nothing.
     let p = q(MCAST);
-    let sender = netns::command(&Cmd::new(MCAST).args(["send", "--count", "5"]));
-    let sender = format!("{:?}", sender.get_program()); // unshare
-    assert!(sender.contains("unshare"), "{sender}");
     let script = format!(
-        "{p} recv --count 1 & pid=$!; sleep 0.3; unshare --net sh -c 'ip link set lo up && \
-         ip route add 224.0.0.0/4 dev lo && {p} send --count 5'; wait $pid; echo rc=$?"
+        "d=$(mktemp -d)
+        {p} recv --count 1 --timeout-ms 1000 --ready-file $d/ready & pid=$!
+        while [ ! -e $d/ready ]; do sleep 0.01; done
+        unshare --net sh -c 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && \"$0\" send --count 5' {p}
+        wait $pid; echo rc=$?
+        rm -r $d"
     );
     let out =
         netns::run(&Cmd::shell(&script), Duration::from_secs(30)).unwrap_or_else(|e| panic!("{e}"));
     let text = out.stdout_str();
     assert!(
+        text.contains("mcast-probe send"),
+        "the sender must have sent: {text}"
+    );
+    assert!(
         text.contains("rc=1"),
-        "receiver should have timed out: {text} {}",
-        out.stderr_str()
+        "the receiver must have timed out: {text}"
     );
     assert!(
         out.stderr_str().contains("received=0"),

@@ -149,7 +149,8 @@ fn processes_mentioning(needle: &str) -> Vec<u32> {
 #[test]
 fn hard_timeout_kills_the_whole_machine() {
     let env = vcan(VcanOptions {
-        timeout: Duration::from_secs(8),
+        // Boot takes ~2 s here, so the command is running when the limit hits.
+        timeout: Duration::from_secs(5),
         ..one_iface(false)
     });
     match env.run(&Cmd::new("/bin/sleep").arg("600")) {

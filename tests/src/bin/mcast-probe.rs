@@ -30,6 +30,9 @@ struct Args {
     port: u16,
     #[arg(long, default_value_t = 10)]
     count: u32,
+    /// How long a receiver waits for all datagrams.
+    #[arg(long, default_value_t = 5000)]
+    timeout_ms: u64,
     /// `recv`: file created once joined, so a script knows when to start `send`.
     #[arg(long)]
     ready_file: Option<PathBuf>,
@@ -57,9 +60,9 @@ fn sender() -> Result<UdpSocket, String> {
     Ok(s)
 }
 
-/// Receives until `count` expected payloads arrived or 5 s passed; returns how many.
-fn receive(s: &UdpSocket, count: u32) -> u32 {
-    let deadline = Instant::now() + Duration::from_secs(5);
+/// Receives until `count` expected payloads arrived or `timeout` passed; returns how many.
+fn receive(s: &UdpSocket, count: u32, timeout: Duration) -> u32 {
+    let deadline = Instant::now() + timeout;
     let mut seen = vec![false; count as usize];
     let mut buf = [0u8; 1500];
     while Instant::now() < deadline && seen.iter().any(|s| !s) {
@@ -91,7 +94,7 @@ fn run(a: &Args) -> Result<String, String> {
     let Some(rx) = rx else {
         return Ok(format!("mcast-probe send group={dest} sent={}", a.count));
     };
-    let got = receive(&rx, a.count);
+    let got = receive(&rx, a.count, Duration::from_millis(a.timeout_ms));
     let line = format!(
         "mcast-probe group={dest} expected={} received={got}",
         a.count
