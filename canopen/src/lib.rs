@@ -18,6 +18,7 @@
 //! - [`protocol`]: the [`protocol::DriveProtocol`] trait, CiA 402 CST and MIT mode.
 //! - [`busload`]: worst-case bus load of a frame layout (classic CAN and CAN FD).
 
+//!
 //! One drive and a master meeting over the in-memory bus under simulated time:
 //!
 //! ```
