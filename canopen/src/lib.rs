@@ -17,7 +17,6 @@
 //! - [`master`]: [`master::DriveMaster`], the host-side core the bridge drives.
 //! - [`protocol`]: the [`protocol::DriveProtocol`] trait, CiA 402 CST and MIT mode.
 //! - [`busload`]: worst-case bus load of a frame layout (classic CAN and CAN FD).
-
 //!
 //! One drive and a master meeting over the in-memory bus under simulated time:
 //!
