@@ -23,6 +23,23 @@ impl<'a> Writer<'a> {
         self.pos
     }
 
+    /// The next `n` bytes of the buffer, to be filled by the caller.
+    #[inline]
+    pub fn reserve(&mut self, n: usize) -> Result<&mut [u8], EncodeError> {
+        let end = self.pos.saturating_add(n);
+        let available = self.buf.len();
+        match self.buf.get_mut(self.pos..end) {
+            Some(dst) => {
+                self.pos = end;
+                Ok(dst)
+            }
+            None => Err(EncodeError::BufferTooSmall {
+                needed: end,
+                available,
+            }),
+        }
+    }
+
     #[inline]
     pub fn put(&mut self, bytes: &[u8]) -> Result<(), EncodeError> {
         let end = self.pos.saturating_add(bytes.len());
@@ -134,6 +151,28 @@ pub trait Field: Sized {
         field: &'static str,
         dims: &[usize],
     ) -> Result<(), DecodeError>;
+
+    /// Encodes a run of values (an array's innermost dimension). Numbers override it to
+    /// bounds-check once per array instead of once per element.
+    fn encode_slice(
+        items: &[Self],
+        w: &mut Writer<'_>,
+        field: &'static str,
+    ) -> Result<(), EncodeError> {
+        items.iter().try_for_each(|e| e.encode_field(w, field))
+    }
+
+    /// Decodes a run of values in place; see [`Field::encode_slice`].
+    fn decode_slice(
+        items: &mut [Self],
+        r: &mut Reader<'_>,
+        field: &'static str,
+        dims: &[usize],
+    ) -> Result<(), DecodeError> {
+        items
+            .iter_mut()
+            .try_for_each(|e| e.decode_field_into(r, field, dims))
+    }
 }
 
 macro_rules! numeric_field {
@@ -154,6 +193,22 @@ macro_rules! numeric_field {
             #[inline]
             fn decode_field_into(&mut self, r: &mut Reader<'_>, field: &'static str, _dims: &[usize]) -> Result<(), DecodeError> {
                 *self = <$t>::from_be_bytes(r.take_array(field)?);
+                Ok(())
+            }
+            fn encode_slice(items: &[Self], w: &mut Writer<'_>, _field: &'static str) -> Result<(), EncodeError> {
+                let dst = w.reserve(items.len().saturating_mul(size_of::<$t>()))?;
+                for (d, e) in dst.chunks_exact_mut(size_of::<$t>()).zip(items) {
+                    d.copy_from_slice(&e.to_be_bytes());
+                }
+                Ok(())
+            }
+            fn decode_slice(items: &mut [Self], r: &mut Reader<'_>, field: &'static str, _dims: &[usize]) -> Result<(), DecodeError> {
+                let src = r.take(items.len().saturating_mul(size_of::<$t>()), field)?;
+                for (e, c) in items.iter_mut().zip(src.chunks_exact(size_of::<$t>())) {
+                    let mut a = [0u8; size_of::<$t>()];
+                    a.copy_from_slice(c);
+                    *e = <$t>::from_be_bytes(a);
+                }
                 Ok(())
             }
         }
@@ -248,7 +303,7 @@ impl<T: Field, const N: usize> Field for [T; N] {
         self.iter().try_for_each(|e| e.check_dims(field, dims))
     }
     fn encode_field(&self, w: &mut Writer<'_>, field: &'static str) -> Result<(), EncodeError> {
-        self.iter().try_for_each(|e| e.encode_field(w, field))
+        T::encode_slice(self, w, field)
     }
     fn decode_field_into(
         &mut self,
@@ -256,8 +311,7 @@ impl<T: Field, const N: usize> Field for [T; N] {
         field: &'static str,
         dims: &[usize],
     ) -> Result<(), DecodeError> {
-        self.iter_mut()
-            .try_for_each(|e| e.decode_field_into(r, field, dims))
+        T::decode_slice(self, r, field, dims)
     }
 }
 
@@ -288,7 +342,7 @@ impl<T: Field> Field for Vec<T> {
         self.iter().try_for_each(|e| e.check_dims(field, rest))
     }
     fn encode_field(&self, w: &mut Writer<'_>, field: &'static str) -> Result<(), EncodeError> {
-        self.iter().try_for_each(|e| e.encode_field(w, field))
+        T::encode_slice(self, w, field)
     }
     fn decode_field_into(
         &mut self,
@@ -312,16 +366,8 @@ impl<T: Field> Field for Vec<T> {
         }
         // Reuse existing elements (and their capacity); grow or shrink to n.
         self.truncate(n);
-        for e in self.iter_mut() {
-            e.decode_field_into(r, field, rest)?;
-        }
-        self.reserve(n - self.len());
-        while self.len() < n {
-            let mut e = T::zero();
-            e.decode_field_into(r, field, rest)?;
-            self.push(e);
-        }
-        Ok(())
+        self.resize_with(n, T::zero);
+        T::decode_slice(self, r, field, rest)
     }
 }
 

@@ -232,7 +232,7 @@ fn build_c() -> (tempfile::TempDir, std::path::PathBuf) {
     std::fs::write(dir.path().join("check.c"), src).unwrap();
     let mut cmd = Command::new("gcc");
     cmd.current_dir(dir.path())
-        .args(["-std=gnu11", "-O1", "-w", "-I.", "-o", "check", "check.c"]);
+        .args(["-std=gnu11", "-O0", "-w", "-I.", "-o", "check", "check.c"]);
     for (p, n) in &names {
         cmd.arg(format!("{p}_{n}.c"));
     }
