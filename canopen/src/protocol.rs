@@ -309,9 +309,16 @@ pub struct MitProtocol {
 }
 
 /// Scales `x` in `min..=max` to an unsigned `bits`-bit integer (rounded, clamped).
+/// Written without `f64::clamp`, which panics on inverted bounds (the fields are public).
 fn float_to_uint(x: f64, min: f64, max: f64, bits: u32) -> (u32, bool) {
     let top = ((1u32 << bits) - 1) as f64;
-    let c = x.clamp(min, max);
+    let c = if x < min {
+        min
+    } else if x > max {
+        max
+    } else {
+        x
+    };
     (((c - min) * top / (max - min)).round() as u32, c != x)
 }
 
@@ -611,5 +618,15 @@ mod tests {
             ..Default::default()
         };
         assert!(MitProtocol::new(1, 1, 0, bad).is_err());
+        // Built by hand, bypassing the check: still no panic.
+        let by_hand = MitProtocol {
+            ranges: MitRanges {
+                t_min: 5.0,
+                t_max: -5.0,
+                ..Default::default()
+            },
+            ..m
+        };
+        assert!(by_hand.encode_command(&JointCommand::default()).is_ok());
     }
 }
