@@ -44,8 +44,8 @@
 //!
 //! # Logs and debugging a failing guest
 //!
-//! Every run has a directory `hil-vcan-*` under `$TMPDIR` (also UML's memory file and its
-//! `uml_dir`) with:
+//! Every run has a directory `hil-vcan-*` under `$TMPDIR` (also UML's `uml_dir`; its memory
+//! file goes to a fresh directory in `/dev/shm`, or `$HIL_UML_MEMDIR`, else here) with:
 //! - `init.sh` (guest) or `run.sh` (native): the generated script, readable and re-runnable;
 //! - `console.log`: the UML kernel's console (boot messages, panics, module errors);
 //! - `guest.log`: the script's own trace (`set -x`) of mounts, insmod and `ip` commands;
@@ -277,6 +277,17 @@ fn find_modules(version: &str) -> Result<PathBuf> {
     Ok(dir)
 }
 
+/// Where UML keeps its guest memory file: a fresh directory in `/dev/shm` (tmpfs) when
+/// possible, so guest memory is never written back to disk (writeback stalls showed up as
+/// multi-millisecond lateness); `None` means the run directory. UML unlinks the file at once.
+fn memory_dir() -> Option<tempfile::TempDir> {
+    let base = std::env::var_os("HIL_UML_MEMDIR").unwrap_or_else(|| "/dev/shm".into());
+    tempfile::Builder::new()
+        .prefix("hil-uml-mem-")
+        .tempdir_in(base)
+        .ok()
+}
+
 /// Size of the host's largest user XSAVE area (CPUID leaf 0xD, sub-leaf 0, ECX).
 #[cfg(target_arch = "x86_64")]
 fn host_xstate_bytes() -> u32 {
@@ -421,6 +432,10 @@ impl VcanEnv {
                 )
                 .map_err(|e| Error::io("chmod init.sh", e))?;
                 let console = dir.create("console.log")?;
+                let mem_dir = memory_dir();
+                let mem_path = mem_dir
+                    .as_ref()
+                    .map_or_else(|| dir.path().to_path_buf(), |d| d.path().to_path_buf());
                 let mut c = Command::new(kernel);
                 c.arg("root=/dev/root")
                     .arg("rootfstype=hostfs")
@@ -433,7 +448,7 @@ impl VcanEnv {
                     .arg("umid=hil-vcan")
                     .env_clear()
                     .env("PATH", "/usr/sbin:/usr/bin:/sbin:/bin")
-                    .env("TMPDIR", dir.path())
+                    .env("TMPDIR", &mem_path)
                     .stdin(Stdio::null())
                     .stdout(
                         console
