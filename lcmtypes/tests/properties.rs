@@ -322,3 +322,34 @@ fn recursion_depth_is_bounded() {
         Err(DecodeError::InvalidLength { value: 65, .. })
     ));
 }
+
+/// The tests' type list (`for_all_types!`) names every type of both packages, so that a new
+/// `.lcm` type cannot slip past the property and cross-tool tests.
+#[test]
+fn test_lists_cover_every_type() {
+    let mut listed = Vec::new();
+    macro_rules! one {
+        ($t:ty, $n:literal, $p:literal) => {
+            listed.push(format!("{}.{}", $p, $n))
+        };
+    }
+    for_all_types!(one);
+    let mut defined = Vec::new();
+    for dir in ["lcm", "tests/lcm"] {
+        let pkg = lcm_codegen::load(&[std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(dir)])
+            .unwrap();
+        for s in pkg.files.iter().flat_map(|f| &f.structs) {
+            defined.push(format!("{}.{}", pkg.name, s.name));
+        }
+    }
+    listed.sort();
+    defined.sort();
+    assert_eq!(listed, defined);
+    // Every channel carries a defined type.
+    for (ch, ty) in lcmtypes::channels::ALL {
+        assert!(
+            defined.iter().any(|d| d == ty),
+            "{ch} carries unknown type {ty}"
+        );
+    }
+}
