@@ -131,6 +131,13 @@ impl Package {
                     return Err(Error::at(&f.path, s.line, 1, msg));
                 }
                 let rn = rust::camel(&s.name);
+                if rust::RESERVED_TYPES.contains(&rn.as_str()) {
+                    let msg = format!(
+                        "struct `{}` would become Rust type `{rn}`, a name the generated code needs; rename it",
+                        s.name
+                    );
+                    return Err(Error::at(&f.path, s.line, 1, msg));
+                }
                 if let Some(other) = rust_names.get(&rn) {
                     let msg = format!(
                         "struct `{}` and `{other}` both become Rust type `{rn}`",
@@ -155,8 +162,11 @@ impl Package {
                     rust::check_member_name(&f.path, m)?;
                 }
                 for c in &s.consts {
-                    if c.name == "FINGERPRINT_BASE" {
-                        let msg = "const name `FINGERPRINT_BASE` is reserved by the generator";
+                    // Inherent consts with these names would shadow `Message`'s in `T::NAME`.
+                    if ["FINGERPRINT_BASE", "FINGERPRINT", "NAME", "MIN_LEN"]
+                        .contains(&c.name.as_str())
+                    {
+                        let msg = format!("const name `{}` is reserved by the generator", c.name);
                         return Err(Error::at(&f.path, c.line, 1, msg));
                     }
                 }

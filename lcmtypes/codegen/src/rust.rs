@@ -16,6 +16,33 @@ const KEYWORDS: &[&str] = &[
     "trait", "true", "try", "type", "typeof", "unsafe", "unsized", "use", "virtual", "where",
     "while", "yield", "abstract", "become",
 ];
+/// Type names the generated code uses unqualified (prelude and imports); a struct may not
+/// shadow them.
+pub const RESERVED_TYPES: &[&str] = &[
+    "Message",
+    "DecodeError",
+    "EncodeError",
+    "String",
+    "Vec",
+    "Result",
+    "Ok",
+    "Err",
+    "Option",
+    "Some",
+    "None",
+    "Default",
+    "Debug",
+    "Clone",
+    "PartialEq",
+    "Sized",
+    "Copy",
+    "Send",
+    "Sync",
+    "Box",
+    "Iterator",
+    "Into",
+    "From",
+];
 const NOT_RAW: &[&str] = &["self", "Self", "super", "crate", "_"];
 
 /// `joint_status` -> `JointStatus` (already CamelCase names are kept).

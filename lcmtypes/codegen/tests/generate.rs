@@ -208,6 +208,16 @@ fn errors_name_file_line_and_column() {
         "2:1",
         "expected `package` or `struct`, found `stuct`",
     );
+    fails_at(
+        "package p;\n\nstruct message { int8_t a; }",
+        "3:1",
+        "Rust type `Message`",
+    );
+    fails_at(
+        "package p;\nstruct string { int8_t a; }",
+        "2:1",
+        "Rust type `String`",
+    );
 }
 
 #[test]
