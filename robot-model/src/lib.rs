@@ -36,9 +36,11 @@ mod energy;
 mod error;
 mod kinematics;
 mod model;
+mod reduced;
 mod rnea;
 pub mod spatial;
 mod urdf;
+mod wrist;
 
 pub use aba::aba;
 pub use crba::crba;
@@ -47,8 +49,10 @@ pub use energy::{kinetic_energy, potential_energy};
 pub use error::{Error, Result};
 pub use kinematics::{ReferenceFrame, forward_kinematics, frame_jacobian, frame_jdot_qd};
 pub use model::{Coordinates, Drive, Frame, FrameId, Joint, JointKind, Model};
+pub use reduced::{ArmDynamics, SimplifiedArm};
 pub use rnea::{coriolis_matrix, gravity, nonlinear_effects, rnea};
 pub use spatial::Se3;
+pub use wrist::AnthropomorphicArm;
 
 /// Directory of a robot shipped in `robot-model/robots/` (e.g. `"planar2dof"`, `"m16ib20"`,
 /// `"ur5"`), for [`Model::from_robot_dir`].

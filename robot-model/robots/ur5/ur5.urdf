@@ -1,0 +1,106 @@
+<?xml version="1.0"?>
+<!--
+  Universal Robots UR5, written by us from published numbers (no file copied):
+  * kinematics (joint origins, axes, limits) as in the ROS-Industrial ur_description package
+    (github.com/ros-industrial/universal_robot, ur5 description, kinetic-devel), which matches
+    Universal Robots' DH parameters d1 = 0.089159, a2 = -0.425, a3 = -0.39225, d4 = 0.10915,
+    d5 = 0.09465, d6 = 0.0823 m;
+  * link masses 4.0 (base), 3.7, 8.393, 2.275, 1.219, 1.219, 0.1879 kg as published by Universal
+    Robots and used in ur_description;
+  * inertias: solid cylinders about each centre of mass, I = m (3 r^2 + l^2) / 12 across and
+    m r^2 / 2 along the axis, with the radii, lengths and centre-of-mass offsets of
+    ur_description's cylinder_inertial approximation (radius 0.06 m for the wrist links, where
+    ur_description has a known 0.6 m typo).
+  Credit: Universal Robots A/S; ROS-Industrial universal_robot contributors (BSD licence).
+-->
+<robot name="ur5">
+  <link name="base_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="4.0"/>
+      <inertia ixx="0.00443333" ixy="0" ixz="0" iyy="0.00443333" iyz="0" izz="0.0072"/>
+    </inertial>
+  </link>
+  <link name="shoulder_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="3.7"/>
+      <inertia ixx="0.0102675" ixy="0" ixz="0" iyy="0.0102675" iyz="0" izz="0.00666"/>
+    </inertial>
+  </link>
+  <link name="upper_arm_link">
+    <inertial>
+      <origin xyz="0 0 0.28" rpy="0 0 0"/>
+      <mass value="8.393"/>
+      <inertia ixx="0.133886" ixy="0" ixz="0" iyy="0.133886" iyz="0" izz="0.0151074"/>
+    </inertial>
+  </link>
+  <link name="forearm_link">
+    <inertial>
+      <origin xyz="0 0 0.25" rpy="0 0 0"/>
+      <mass value="2.275"/>
+      <inertia ixx="0.0312168" ixy="0" ixz="0" iyy="0.0312168" iyz="0" izz="0.004095"/>
+    </inertial>
+  </link>
+  <link name="wrist_1_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="1.219"/>
+      <inertia ixx="0.0025599" ixy="0" ixz="0" iyy="0.0025599" iyz="0" izz="0.0021942"/>
+    </inertial>
+  </link>
+  <link name="wrist_2_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="1.219"/>
+      <inertia ixx="0.0025599" ixy="0" ixz="0" iyy="0.0025599" iyz="0" izz="0.0021942"/>
+    </inertial>
+  </link>
+  <link name="wrist_3_link">
+    <inertial>
+      <origin xyz="0 0 0" rpy="0 0 0"/>
+      <mass value="0.1879"/>
+      <inertia ixx="8.46959e-05" ixy="0" ixz="0" iyy="8.46959e-05" iyz="0" izz="0.000132117"/>
+    </inertial>
+  </link>
+  <link name="ee_link"/>
+  <link name="tool0"/>
+  <joint name="shoulder_pan_joint" type="revolute">
+    <parent link="base_link"/><child link="shoulder_link"/>
+    <origin xyz="0 0 0.089159" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="150" velocity="3.15"/>
+  </joint>
+  <joint name="shoulder_lift_joint" type="revolute">
+    <parent link="shoulder_link"/><child link="upper_arm_link"/>
+    <origin xyz="0 0.13585 0" rpy="0 1.5707963267948966 0"/><axis xyz="0 1 0"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="150" velocity="3.15"/>
+  </joint>
+  <joint name="elbow_joint" type="revolute">
+    <parent link="upper_arm_link"/><child link="forearm_link"/>
+    <origin xyz="0 -0.1197 0.425" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-3.141592653589793" upper="3.141592653589793" effort="150" velocity="3.15"/>
+  </joint>
+  <joint name="wrist_1_joint" type="revolute">
+    <parent link="forearm_link"/><child link="wrist_1_link"/>
+    <origin xyz="0 0 0.39225" rpy="0 1.5707963267948966 0"/><axis xyz="0 1 0"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28" velocity="3.2"/>
+  </joint>
+  <joint name="wrist_2_joint" type="revolute">
+    <parent link="wrist_1_link"/><child link="wrist_2_link"/>
+    <origin xyz="0 0.093 0" rpy="0 0 0"/><axis xyz="0 0 1"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28" velocity="3.2"/>
+  </joint>
+  <joint name="wrist_3_joint" type="revolute">
+    <parent link="wrist_2_link"/><child link="wrist_3_link"/>
+    <origin xyz="0 0 0.09465" rpy="0 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-6.283185307179586" upper="6.283185307179586" effort="28" velocity="3.2"/>
+  </joint>
+  <joint name="ee_fixed_joint" type="fixed">
+    <parent link="wrist_3_link"/><child link="ee_link"/>
+    <origin xyz="0 0.0823 0" rpy="0 0 1.5707963267948966"/>
+  </joint>
+  <joint name="wrist_3_link-tool0_fixed_joint" type="fixed">
+    <parent link="wrist_3_link"/><child link="tool0"/>
+    <origin xyz="0 0.0823 0" rpy="-1.5707963267948966 0 0"/>
+  </joint>
+</robot>
