@@ -1,0 +1,193 @@
+//! Shared test helpers: hand-written message types and the network-namespace re-exec.
+#![allow(dead_code)]
+
+use lcmtypes::{DecodeError, EncodeError, Message};
+use std::process::Command;
+
+/// A small hand-encoded message (`int64 utime; int32 n; double values[n];`), standing in for
+/// generated types so the binding is tested independently of the generator.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Sample {
+    pub utime: i64,
+    pub n: i32,
+    pub values: Vec<f64>,
+}
+
+impl Message for Sample {
+    const NAME: &'static str = "test.sample";
+    const FINGERPRINT: u64 = 0x1234_5678_9abc_def0;
+
+    fn encoded_len(&self) -> usize {
+        8 + 8 + 4 + 8 * self.values.len()
+    }
+
+    fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        if self.n as usize != self.values.len() || self.n < 0 {
+            return Err(EncodeError::LengthMismatch {
+                field: "values",
+                declared: self.n.into(),
+                actual: self.values.len(),
+            });
+        }
+        let len = self.encoded_len();
+        if buf.len() < len {
+            return Err(EncodeError::BufferTooSmall {
+                needed: len,
+                available: buf.len(),
+            });
+        }
+        buf[0..8].copy_from_slice(&Self::FINGERPRINT.to_be_bytes());
+        buf[8..16].copy_from_slice(&self.utime.to_be_bytes());
+        buf[16..20].copy_from_slice(&self.n.to_be_bytes());
+        for (i, v) in self.values.iter().enumerate() {
+            buf[20 + 8 * i..28 + 8 * i].copy_from_slice(&v.to_be_bytes());
+        }
+        Ok(len)
+    }
+
+    fn decode(buf: &[u8]) -> Result<Self, DecodeError> {
+        let mut s = Sample::default();
+        s.decode_into(buf)?;
+        Ok(s)
+    }
+
+    fn decode_into(&mut self, buf: &[u8]) -> Result<(), DecodeError> {
+        let take = |at: usize, n: usize, field| {
+            buf.get(at..at + n).ok_or(DecodeError::Truncated { field })
+        };
+        let fp = u64::from_be_bytes(take(0, 8, "fingerprint")?.try_into().unwrap());
+        if fp != Self::FINGERPRINT {
+            return Err(DecodeError::WrongFingerprint {
+                expected: Self::FINGERPRINT,
+                found: fp,
+            });
+        }
+        self.utime = i64::from_be_bytes(take(8, 8, "utime")?.try_into().unwrap());
+        self.n = i32::from_be_bytes(take(16, 4, "n")?.try_into().unwrap());
+        if self.n < 0 || 20 + 8 * self.n as usize > buf.len() {
+            return Err(DecodeError::InvalidLength {
+                field: "n",
+                value: self.n.into(),
+            });
+        }
+        self.values.clear();
+        for i in 0..self.n as usize {
+            self.values.push(f64::from_be_bytes(
+                take(20 + 8 * i, 8, "values")?.try_into().unwrap(),
+            ));
+        }
+        let end = 20 + 8 * self.n as usize;
+        if buf.len() > end {
+            return Err(DecodeError::TrailingBytes {
+                count: buf.len() - end,
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Sample {
+    pub fn new(utime: i64, values: &[f64]) -> Self {
+        Sample {
+            utime,
+            n: values.len() as i32,
+            values: values.to_vec(),
+        }
+    }
+}
+
+/// A second type with another fingerprint: the "wrong-type publisher".
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Other {
+    pub x: i64,
+}
+
+impl Message for Other {
+    const NAME: &'static str = "test.other";
+    const FINGERPRINT: u64 = 0x0bad_cafe_0000_0001;
+
+    fn encoded_len(&self) -> usize {
+        16
+    }
+
+    fn encode(&self, buf: &mut [u8]) -> Result<usize, EncodeError> {
+        if buf.len() < 16 {
+            return Err(EncodeError::BufferTooSmall {
+                needed: 16,
+                available: buf.len(),
+            });
+        }
+        buf[0..8].copy_from_slice(&Self::FINGERPRINT.to_be_bytes());
+        buf[8..16].copy_from_slice(&self.x.to_be_bytes());
+        Ok(16)
+    }
+
+    fn decode(buf: &[u8]) -> Result<Self, DecodeError> {
+        let mut o = Other::default();
+        o.decode_into(buf)?;
+        Ok(o)
+    }
+
+    fn decode_into(&mut self, buf: &[u8]) -> Result<(), DecodeError> {
+        if buf.len() != 16 {
+            return Err(DecodeError::Truncated { field: "x" });
+        }
+        let fp = u64::from_be_bytes(buf[0..8].try_into().unwrap());
+        if fp != Self::FINGERPRINT {
+            return Err(DecodeError::WrongFingerprint {
+                expected: Self::FINGERPRINT,
+                found: fp,
+            });
+        }
+        self.x = i64::from_be_bytes(buf[8..16].try_into().unwrap());
+        Ok(())
+    }
+}
+
+/// Env var telling a re-executed test binary that it runs inside the private namespace.
+pub const NETNS_ENV: &str = "LCM_TEST_IN_NETNS";
+
+/// True inside the namespace created by [`run_in_netns`] for `test`.
+pub fn in_netns(test: &str) -> bool {
+    std::env::var(NETNS_ENV).is_ok_and(|v| v == test)
+}
+
+/// Panics with the set-up hint when a required tool is missing (tests never skip silently).
+pub fn require_tool(tool: &str) {
+    let found = std::env::var_os("PATH")
+        .map(|p| std::env::split_paths(&p).any(|d| d.join(tool).is_file()))
+        .unwrap_or(false);
+    assert!(
+        found,
+        "`{tool}` not found on PATH: run scripts/setup.sh (as root) to install it"
+    );
+}
+
+/// Re-runs the test `test` of this binary under `unshare -n` (a fresh network namespace with
+/// only `lo`), after `ip link set lo up` and a multicast route on `lo`, and asserts it passed.
+/// Never touches the machine's real interfaces.
+pub fn run_in_netns(test: &str) {
+    require_tool("unshare");
+    require_tool("ip");
+    let exe = std::env::current_exe().expect("test binary path");
+    let script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"";
+    let out = Command::new("unshare")
+        .args(["-n", "--", "sh", "-c", script, "sh"])
+        .arg(&exe)
+        .args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .env(NETNS_ENV, test)
+        .output()
+        .expect("spawn unshare");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success(),
+        "inner run of `{test}` under `unshare -n` failed ({}); needs root (run scripts/setup.sh for \
+         unshare/ip)\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
+        out.status
+    );
+    assert!(
+        stdout.contains("1 passed"),
+        "inner run of `{test}` did not run the test:\n{stdout}"
+    );
+}

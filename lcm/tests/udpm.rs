@@ -1,0 +1,194 @@
+//! udpm tests. Each runs its body in a private network namespace (`unshare -n`) with
+//! multicast routed over `lo`, by re-executing this test binary; the machine's real
+//! interfaces are never used. Requires root (unshare) and iproute2; lcm-logger for the last.
+
+mod common;
+
+use common::{Sample, in_netns, require_tool, run_in_netns};
+use lcm::Lcm;
+use lcm::log::LogReader;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// A non-default group/port, so even a leaked packet could not reach a real LCM network.
+const URL: &str = "udpm://239.255.76.99:7699?ttl=0";
+
+/// Handles until `done()` or 10 s pass (a generous upper bound, not a timing assertion).
+fn handle_until(lcm: &mut Lcm, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !done() && Instant::now() < deadline {
+        lcm.handle_timeout(Duration::from_millis(50)).unwrap();
+    }
+}
+
+#[test]
+fn udpm_typed_round_trip_between_two_handles() {
+    if !in_netns("udpm_typed_round_trip_between_two_handles") {
+        return run_in_netns("udpm_typed_round_trip_between_two_handles");
+    }
+    let mut publisher = Lcm::open(URL).unwrap();
+    let mut subscriber = Lcm::open(URL).unwrap();
+    let got: Arc<Mutex<Vec<Sample>>> = Arc::default();
+    let g = got.clone();
+    subscriber
+        .subscribe::<Sample, _>("UDPM_SAMPLE", move |_, m| g.lock().unwrap().push(m))
+        .unwrap();
+    let sent: Vec<Sample> = (0..20).map(|i| Sample::new(i, &[i as f64; 6])).collect();
+    for s in &sent {
+        publisher.publish("UDPM_SAMPLE", s).unwrap();
+    }
+    handle_until(&mut subscriber, || got.lock().unwrap().len() >= sent.len());
+    assert_eq!(*got.lock().unwrap(), sent);
+    assert_eq!(subscriber.decode_failures("UDPM_SAMPLE"), 0);
+}
+
+#[test]
+fn udpm_queue_capacity_drops_new_messages_while_full() {
+    if !in_netns("udpm_queue_capacity_drops_new_messages_while_full") {
+        return run_in_netns("udpm_queue_capacity_drops_new_messages_while_full");
+    }
+    let mut lcm = Lcm::open(URL).unwrap();
+    let got: Arc<Mutex<Vec<i64>>> = Arc::default();
+    let g = got.clone();
+    let id = lcm
+        .subscribe::<Sample, _>("CAP", move |_, m| g.lock().unwrap().push(m.utime))
+        .unwrap();
+    lcm.set_queue_capacity(id, 2).unwrap();
+    let end = Arc::new(Mutex::new(false));
+    let e = end.clone();
+    lcm.subscribe_raw("CAP_END", move |_, _| *e.lock().unwrap() = true)
+        .unwrap();
+    for i in 0..5 {
+        lcm.publish("CAP", &Sample::new(i, &[])).unwrap();
+    }
+    // liblcm's receive thread enqueues in the background; dispatching before it has seen all
+    // five would free a slot early. Loopback delivers within microseconds, so 500 ms of
+    // settling is ample; the marker then bounds the handling loop without further sleeps.
+    std::thread::sleep(Duration::from_millis(500));
+    lcm.publish_raw("CAP_END", b"").unwrap();
+    handle_until(&mut lcm, || *end.lock().unwrap());
+    // Observed with liblcm 1.3.1: udpm keeps capacity + 1 messages (one more than set), and
+    // drops the rest; memq keeps everything.
+    assert_eq!(*got.lock().unwrap(), vec![0, 1, 2]);
+}
+
+/// Kills (SIGINT) and reaps the lcm-logger child even when the test fails, so it cannot
+/// outlive the test and hold the outer process's pipes open.
+struct Logger(std::process::Child);
+
+impl Logger {
+    fn stop(&mut self) -> std::process::ExitStatus {
+        // SAFETY: plain kill(2) on the child we spawned and have not reaped yet.
+        unsafe { libc::kill(self.0.id() as i32, libc::SIGINT) };
+        self.0.wait().expect("wait for lcm-logger")
+    }
+}
+
+impl Drop for Logger {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            self.stop();
+        }
+    }
+}
+
+/// Channels of the complete events in the log so far (a partly written tail is ignored).
+fn logged_channels(path: &std::path::Path) -> Vec<String> {
+    let Ok(reader) = LogReader::open(path) else {
+        return Vec::new();
+    };
+    reader.map_while(Result::ok).map(|e| e.channel).collect()
+}
+
+/// Waits until `done(channels logged so far)`. lcm-logger only flushes its file when a new
+/// message arrives after the flush interval, so each poll publishes a `PROBE` heartbeat.
+fn wait_logged(
+    lcm: &mut Lcm,
+    path: &std::path::Path,
+    what: &str,
+    done: impl Fn(&[String]) -> bool,
+) {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    loop {
+        let chans = logged_channels(path);
+        if done(&chans) {
+            return;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "lcm-logger never logged {what}; logged: {chans:?}"
+        );
+        lcm.publish_raw("PROBE", b"probe").unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn lcm_logger_records_rust_publishes() {
+    if !in_netns("lcm_logger_records_rust_publishes") {
+        require_tool("lcm-logger");
+        return run_in_netns("lcm_logger_records_rust_publishes");
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("run.lcmlog");
+    let mut logger = Logger(
+        std::process::Command::new("lcm-logger")
+            .arg(format!("--lcm-url={URL}"))
+            .arg("--quiet")
+            .arg(&path)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("spawn lcm-logger (run scripts/setup.sh)"),
+    );
+
+    // The logger is ready once a probe shows up in its file.
+    let mut lcm = Lcm::open(URL).unwrap();
+    wait_logged(&mut lcm, &path, "a probe", |c| {
+        c.iter().any(|c| c == "PROBE")
+    });
+
+    // lcm-logger keeps liblcm's default queue of 30 per subscription and drops what arrives
+    // while it is full, so publish in batches of 20 and wait for each to reach the file.
+    const N: i64 = 200;
+    const BATCH: usize = 20;
+    let sent: Vec<Sample> = (0..N)
+        .map(|i| Sample::new(i, &[i as f64 * 0.25; 6]))
+        .collect();
+    for (b, batch) in sent.chunks(BATCH).enumerate() {
+        for s in batch {
+            lcm.publish("LOGGED", s).unwrap();
+        }
+        let want = (b + 1) * BATCH;
+        wait_logged(&mut lcm, &path, &format!("{want} messages"), |c| {
+            c.iter().filter(|c| *c == "LOGGED").count() >= want
+        });
+    }
+    lcm.publish_raw("LOG_END", b"end").unwrap();
+    wait_logged(&mut lcm, &path, "LOG_END", |c| {
+        c.iter().any(|c| c == "LOG_END")
+    });
+    let status = logger.stop();
+    assert!(status.success(), "lcm-logger exited with {status}");
+
+    let events: Vec<_> = LogReader::open(&path)
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    let logged: Vec<Sample> = events
+        .iter()
+        .filter(|e| e.channel == "LOGGED")
+        .map(|e| e.decode::<Sample>().unwrap())
+        .collect();
+    assert_eq!(logged, sent);
+    // Event numbers count up from 0 in steps of 1 and timestamps never go back.
+    assert!(
+        events
+            .iter()
+            .enumerate()
+            .all(|(i, e)| e.event_number == i as i64)
+    );
+    assert!(events.iter().filter(|e| e.channel == "PROBE").count() >= 1);
+    assert!(events.windows(2).all(|w| w[0].timestamp <= w[1].timestamp));
+    assert_eq!(events.iter().filter(|e| e.channel == "LOG_END").count(), 1);
+}
