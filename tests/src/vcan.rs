@@ -47,15 +47,18 @@
 //! Every run has a directory `hil-vcan-*` under `$TMPDIR` (also UML's `uml_dir`; its memory
 //! file goes to a fresh directory in `/dev/shm`, or `$HIL_UML_MEMDIR`, else here) with:
 //! - `init.sh` (guest) or `run.sh` (native): the generated script, readable and re-runnable;
+//! - `boot.sh` (guest): the `linux.uml` command line and environment of the run;
 //! - `console.log`: the UML kernel's console (boot messages, panics, module errors);
 //! - `guest.log`: the script's own trace (`set -x`) of mounts, insmod and `ip` commands;
 //! - `stdout`, `stderr`, `status`, `started`: the command's output, exit code, and the wall
 //!   clock when it started (used for [`RunTimes::setup`]).
 //!
 //! The directory is deleted after a run unless the harness failed (timeout, no status), in
-//! which case the error names it, or `HIL_KEEP_RUNS=1` is set. To poke at a guest by hand, run
-//! `linux.uml` with the command line printed at the top of `console.log`, with an `init=` of
-//! your own (a shell: `init=/bin/sh` with `con0=fd:0,fd:1` gives an interactive console).
+//! which case the error names it, or `HIL_KEEP_RUNS=1` is set. `boot.sh` there is the exact
+//! UML invocation (environment included); to poke at a guest by hand, build the shim if the
+//! host needs it (`cc -O2 -shared -fPIC -o /tmp/xs.so scripts/uml/xstate-shim.c -ldl`, then
+//! point `LD_PRELOAD` at it) and run that line with `init=/bin/sh` and stdin/stdout on a
+//! terminal for an interactive guest shell.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -351,6 +354,28 @@ fn uml_kind(given: Option<&Path>) -> Result<Kind> {
     })
 }
 
+/// `Command` as a re-runnable `sh` line: `env -i K=V ... program args`.
+fn boot_line(c: &Command) -> Vec<u8> {
+    let mut s = b"#!/bin/sh\n# The UML boot of this run (hil_tests::vcan).\nexec env -i".to_vec();
+    for (k, v) in c.get_envs() {
+        if let Some(v) = v {
+            let mut kv = k.to_os_string();
+            kv.push("=");
+            kv.push(v);
+            s.push(b' ');
+            s.extend(quote(kv));
+        }
+    }
+    s.push(b' ');
+    s.extend(quote(c.get_program()));
+    for a in c.get_args() {
+        s.push(b' ');
+        s.extend(quote(a));
+    }
+    s.push(b'\n');
+    s
+}
+
 impl VcanEnv {
     pub fn new(opts: VcanOptions) -> Result<Self> {
         validate(&opts)?;
@@ -462,6 +487,7 @@ impl VcanEnv {
                 if let Some(p) = self.opts.rt_priority {
                     set_fifo(&mut c, p);
                 }
+                dir.write("boot.sh", &boot_line(&c))?;
                 let ended = run_with_timeout(c, "linux.uml", self.opts.timeout)?;
                 (ended, "UML guest", "console.log")
             }
@@ -640,6 +666,33 @@ mod tests {
                 assert!(e.to_string().contains("scripts/setup.sh"), "{e}")
             }
             (has, other) => panic!("host_has_vcan={has} but native gave {other:?}"),
+        }
+    }
+
+    #[test]
+    fn native_backend_runs_in_a_namespace_or_reports_the_failed_step() {
+        // Forced native even where the host lacks vcan: set-up must then fail cleanly, naming
+        // the step, instead of running the command without interfaces.
+        let env = VcanEnv {
+            opts: VcanOptions {
+                interfaces: vec!["vcan0".into()],
+                timeout: Duration::from_secs(20),
+                ..Default::default()
+            },
+            kind: Kind::Native,
+        };
+        let r = env.run(&Cmd::shell("cat /sys/class/net/vcan0/mtu; ip route show"));
+        match (host_has_vcan(), r) {
+            (true, Ok(out)) => {
+                assert!(out.success(), "{out:?}");
+                assert!(out.stdout_str().starts_with("16\n"), "{out:?}");
+                assert!(out.stdout_str().contains("224.0.0.0/4 dev lo"), "{out:?}");
+            }
+            (false, Err(Error::NoStatus { detail, dir, .. })) => {
+                assert!(detail.contains("harness: vcan vcan0"), "{detail}");
+                std::fs::remove_dir_all(dir).ok();
+            }
+            (has, other) => panic!("host_has_vcan={has}, got {other:?}"),
         }
     }
 
