@@ -4,9 +4,11 @@
 
 mod common;
 
-use common::{Sample, in_netns, require_tool, run_in_netns};
+use common::{Sample, in_netns, joint_status, require_tool, run_in_netns};
 use lcm::Lcm;
 use lcm::log::LogReader;
+use lcmtypes::channels::HIL_JOINT_STATUS;
+use lcmtypes::hil::{JointCommand, JointStatus};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -28,18 +30,44 @@ fn udpm_typed_round_trip_between_two_handles() {
     }
     let mut publisher = Lcm::open(URL).unwrap();
     let mut subscriber = Lcm::open(URL).unwrap();
-    let got: Arc<Mutex<Vec<Sample>>> = Arc::default();
+    let got: Arc<Mutex<Vec<JointStatus>>> = Arc::default();
     let g = got.clone();
-    subscriber
-        .subscribe::<Sample, _>("UDPM_SAMPLE", move |_, m| g.lock().unwrap().push(m))
+    let id = subscriber
+        .subscribe_into(
+            HIL_JOINT_STATUS,
+            JointStatus::default(),
+            move |_, m: &JointStatus| g.lock().unwrap().push(m.clone()),
+        )
         .unwrap();
-    let sent: Vec<Sample> = (0..20).map(|i| Sample::new(i, &[i as f64; 6])).collect();
+    let end = Arc::new(Mutex::new(false));
+    let e = end.clone();
+    subscriber
+        .subscribe_raw("END", move |_, _| *e.lock().unwrap() = true)
+        .unwrap();
+    // 20 < the default queue of 30, so nothing is dropped even if the subscriber lags.
+    let sent: Vec<JointStatus> = (0..20).map(joint_status).collect();
     for s in &sent {
-        publisher.publish("UDPM_SAMPLE", s).unwrap();
+        publisher.publish(HIL_JOINT_STATUS, s).unwrap();
     }
-    handle_until(&mut subscriber, || got.lock().unwrap().len() >= sent.len());
+    // A wrong-type publisher on the same channel is counted, not delivered.
+    let wrong = JointCommand {
+        num_joints: 1,
+        tau_motor: vec![1.0],
+        ..Default::default()
+    };
+    publisher.publish(HIL_JOINT_STATUS, &wrong).unwrap();
+    // Packets arrive in order, so once END is dispatched everything before it has been.
+    publisher.publish_raw("END", b"end").unwrap();
+    handle_until(&mut subscriber, || *end.lock().unwrap());
     assert_eq!(*got.lock().unwrap(), sent);
-    assert_eq!(subscriber.decode_failures("UDPM_SAMPLE"), 0);
+    assert_eq!(subscriber.decode_failures(HIL_JOINT_STATUS), 1);
+    let st = subscriber.stats(id).unwrap();
+    assert_eq!((st.received, st.handled, st.decode_failures), (21, 20, 1));
+    let fail = st.last_decode_failure.unwrap();
+    assert!(
+        matches!(fail.error, lcmtypes::DecodeError::WrongFingerprint { .. }),
+        "{fail:?}"
+    );
 }
 
 #[test]
@@ -152,16 +180,14 @@ fn lcm_logger_records_rust_publishes() {
     // while it is full, so publish in batches of 20 and wait for each to reach the file.
     const N: i64 = 200;
     const BATCH: usize = 20;
-    let sent: Vec<Sample> = (0..N)
-        .map(|i| Sample::new(i, &[i as f64 * 0.25; 6]))
-        .collect();
+    let sent: Vec<JointStatus> = (0..N).map(joint_status).collect();
     for (b, batch) in sent.chunks(BATCH).enumerate() {
         for s in batch {
-            lcm.publish("LOGGED", s).unwrap();
+            lcm.publish(HIL_JOINT_STATUS, s).unwrap();
         }
         let want = (b + 1) * BATCH;
         wait_logged(&mut lcm, &path, &format!("{want} messages"), |c| {
-            c.iter().filter(|c| *c == "LOGGED").count() >= want
+            c.iter().filter(|c| *c == HIL_JOINT_STATUS).count() >= want
         });
     }
     lcm.publish_raw("LOG_END", b"end").unwrap();
@@ -175,10 +201,10 @@ fn lcm_logger_records_rust_publishes() {
         .unwrap()
         .collect::<Result<_, _>>()
         .unwrap();
-    let logged: Vec<Sample> = events
+    let logged: Vec<JointStatus> = events
         .iter()
-        .filter(|e| e.channel == "LOGGED")
-        .map(|e| e.decode::<Sample>().unwrap())
+        .filter(|e| e.channel == HIL_JOINT_STATUS)
+        .map(|e| e.decode::<JointStatus>().unwrap())
         .collect();
     assert_eq!(logged, sent);
     // Event numbers count up from 0 in steps of 1 and timestamps never go back.

@@ -191,3 +191,21 @@ pub fn run_in_netns(test: &str) {
         "inner run of `{test}` did not run the test:\n{stdout}"
     );
 }
+
+/// A 6-joint `hil.joint_status` whose values all depend on `i` (so mix-ups show).
+pub fn joint_status(i: i64) -> lcmtypes::hil::JointStatus {
+    let f = i as f64;
+    lcmtypes::hil::JointStatus {
+        utime: 1_000 * i,
+        seq: i,
+        command_seq: i - 1,
+        session_id: 77,
+        num_joints: 6,
+        q_motor: (0..6).map(|j| f * 0.01 + j as f64).collect(),
+        qd_motor: (0..6).map(|j| -f * 0.5 - j as f64).collect(),
+        tau_measured: (0..6).map(|j| f * 1e-3 * j as f64).collect(),
+        tau_commanded: (0..6).map(|j| f + 0.125 * j as f64).collect(),
+        drive_state: vec![lcmtypes::hil::JointStatus::ENABLED; 6],
+        fault_code: (0..6).map(|j| (i as i32) * 10 + j).collect(),
+    }
+}
