@@ -5,7 +5,7 @@
 //! overrun shows up as lateness of the next cycles instead of being hidden. All samples go into
 //! a vector allocated and touched before the loop, and memory is locked. Prints one parseable line:
 //!
-//! `rt-probe cycles=5000 period_us=1000 limit_us=1000 on_time=0.99980 p50_us=61.2 p99_us=130.4 max_us=1520.0`
+//! `rt-probe cycles=5000 period_us=1000 limit_us=1000 fifo=1 on_time=0.99980 p50_us=61.2 p99_us=130.4 max_us=1520.0`
 //!
 //! (followed by `late_cycles=`, `first_late_s=`, `last_late_s=`: how many cycles were late and
 //! when the first and last of them happened, -1 when none), where `on_time` is the fraction
@@ -25,7 +25,7 @@ struct Args {
     /// Lateness still counted as on time.
     #[arg(long, default_value_t = 1000)]
     limit_us: u32,
-    /// Ask for SCHED_FIFO priority 50 (fails without the privilege).
+    /// Ask for SCHED_FIFO priority 50 (reported as `fifo=1`; without the privilege `fifo=0`).
     #[arg(long)]
     fifo: bool,
 }
@@ -66,11 +66,17 @@ fn run(a: &Args) -> Result<String, String> {
     if a.period_us == 0 {
         return Err("--period-us must be positive".into());
     }
+    // Best effort: without the privilege the loop still runs, and `fifo=0` says so.
+    let mut fifo = false;
     if a.fifo {
         let p = libc::sched_param { sched_priority: 50 };
         // SAFETY: valid sched_param for the calling thread.
-        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } != 0 {
-            return Err(format!("SCHED_FIFO: {}", std::io::Error::last_os_error()));
+        fifo = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0;
+        if !fifo {
+            eprintln!(
+                "rt-probe: SCHED_FIFO refused ({}), running at normal priority",
+                std::io::Error::last_os_error()
+            );
         }
     }
     let period = i64::from(a.period_us) * 1000;
@@ -111,9 +117,10 @@ fn run(a: &Args) -> Result<String, String> {
     let on_time = 1.0 - late_cycles as f64 / cycles as f64;
     let us = |ns: i64| ns as f64 / 1000.0;
     Ok(format!(
-        "rt-probe cycles={cycles} period_us={} limit_us={} on_time={on_time:.5} p50_us={:.1} p99_us={:.1} max_us={:.1} late_cycles={late_cycles} first_late_s={:.3} last_late_s={:.3}",
+        "rt-probe cycles={cycles} period_us={} limit_us={} fifo={} on_time={on_time:.5} p50_us={:.1} p99_us={:.1} max_us={:.1} late_cycles={late_cycles} first_late_s={:.3} last_late_s={:.3}",
         a.period_us,
         a.limit_us,
+        u8::from(fifo),
         us(quantile(&late, 0.5)),
         us(quantile(&late, 0.99)),
         us(*late.last().unwrap_or(&0)),
