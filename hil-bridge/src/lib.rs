@@ -1,1 +1,15 @@
-//! LCM <-> SocketCAN bridge to CiA 402 drives.
+//! hil-bridge: LCM <-> SocketCAN at 1 kHz to CiA 402 drives.
+//!
+//! - [`config`]: the TOML configuration, validated up front (errors name the field).
+//! - [`bridge`]: [`Bridge`], the sans-IO core: one `canopen::master::DriveMaster` per bus,
+//!   joint units and signs, sessions, command checks, watchdog and the cross-bus safety latch.
+//! - [`edge`]: LCM message <-> core struct adapters (pure functions).
+//!
+//! The `hil-bridge` binary is the only place that opens sockets or reads the clock.
+
+pub mod bridge;
+pub mod config;
+pub mod edge;
+
+pub use bridge::{Bridge, Command, Event, Mode, Operator, Trip};
+pub use config::{Config, ConfigError};

@@ -1,0 +1,418 @@
+//! Bridge configuration (TOML): buses, joints, units, limits, timeouts.
+//!
+//! Parsed with serde (unknown keys are refused, so a typo is an error, not a silent default),
+//! then validated as a whole: every error names the field, e.g. `joint[2].node`. The joint
+//! order in the file is the joint index of the LCM messages.
+
+use serde::Deserialize;
+use thiserror::Error;
+
+/// A configuration the bridge refuses; the message names the field.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ConfigError {
+    #[error("TOML: {0}")]
+    Toml(String),
+    #[error("`{field}`: {why}")]
+    Field { field: String, why: String },
+    #[error("bus `{bus}`: {why}")]
+    BusLoad { bus: String, why: String },
+}
+
+fn field(f: impl Into<String>, why: impl Into<String>) -> ConfigError {
+    ConfigError::Field {
+        field: f.into(),
+        why: why.into(),
+    }
+}
+
+/// CAN FD data phase of a bus.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FdConfig {
+    /// Data-phase bit rate, bit/s.
+    pub data_bitrate: u32,
+    /// Bit-rate switch: the data phase runs at `data_bitrate`.
+    #[serde(default = "yes")]
+    pub brs: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// One CAN bus.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BusConfig {
+    /// Name the joints refer to.
+    pub name: String,
+    /// Linux interface, e.g. `can0` or `vcan0`.
+    pub interface: String,
+    /// Nominal (arbitration) bit rate, bit/s.
+    #[serde(default = "default_bitrate")]
+    pub bitrate: u32,
+    /// CAN FD PDOs when present.
+    #[serde(default)]
+    pub fd: Option<FdConfig>,
+}
+
+fn default_bitrate() -> u32 {
+    1_000_000
+}
+
+/// Which side of the gear the drive's encoder (0x6064) measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum EncoderSide {
+    #[default]
+    Motor,
+    /// Link side: the bridge multiplies by `gear_ratio` to report motor angles.
+    Link,
+}
+
+/// One joint and the drive that actuates it.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointConfig {
+    pub name: String,
+    /// Name of a `[[bus]]`.
+    pub bus: String,
+    /// CANopen node id, 1..=127, unique per bus.
+    pub node: u8,
+    /// Rated torque 0x6076 of the drive, Nm (motor side); 0x6071 is per mille of it.
+    pub rated_torque_nm: f64,
+    /// Encoder counts per revolution of the encoder's shaft.
+    pub counts_per_rev: u32,
+    /// Motor revolutions per link revolution (used when `encoder_side = "link"`).
+    #[serde(default = "one")]
+    pub gear_ratio: f64,
+    #[serde(default)]
+    pub encoder_side: EncoderSide,
+    /// +1 or -1: sign between the controller's joint axis and the drive's.
+    #[serde(default = "plus_one")]
+    pub direction: i8,
+    /// Largest |motor torque| sent, Nm; larger commands are clamped and counted. Also written
+    /// to the drive's 0x6072 (in per mille of rated torque).
+    pub max_torque_nm: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+fn plus_one() -> i8 {
+    1
+}
+
+/// Timeouts. The watchdog ages are measured from the last accepted joint command.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Timeouts {
+    /// A command older than this gives zero torque, µs.
+    pub watchdog_us: u64,
+    /// A command older than this quick-stops every drive, µs (>= `watchdog_us`).
+    pub watchdog_quick_stop_us: u64,
+    /// Heartbeat producer time written to each drive's 0x1017, ms.
+    pub heartbeat_producer_ms: u16,
+    /// A drive whose heartbeat is older than this is lost, ms.
+    pub heartbeat_timeout_ms: u32,
+    /// Boot-up messages must arrive within this long of the NMT reset, ms.
+    pub boot_timeout_ms: u32,
+    /// Each SDO answer must arrive within this long, ms.
+    pub sdo_timeout_ms: u32,
+}
+
+impl Default for Timeouts {
+    fn default() -> Self {
+        Timeouts {
+            watchdog_us: 3_000,
+            watchdog_quick_stop_us: 5_000,
+            heartbeat_producer_ms: 100,
+            heartbeat_timeout_ms: 250,
+            boot_timeout_ms: 2_000,
+            sdo_timeout_ms: 50,
+        }
+    }
+}
+
+/// The whole bridge configuration.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// SYNC period, µs.
+    #[serde(default = "default_cycle")]
+    pub cycle_us: u32,
+    /// Bridge status period, ms.
+    #[serde(default = "default_status")]
+    pub status_period_ms: u32,
+    /// Largest accepted worst-case bus load, a fraction (0.8 = 80 %).
+    #[serde(default = "default_ceiling")]
+    pub busload_ceiling: f64,
+    /// Cut-off of the first-order low-pass on the host's velocity estimate, Hz (0 = none).
+    #[serde(default = "default_fc")]
+    pub velocity_filter_hz: f64,
+    #[serde(default)]
+    pub timeouts: Timeouts,
+    #[serde(rename = "bus")]
+    pub buses: Vec<BusConfig>,
+    #[serde(rename = "joint")]
+    pub joints: Vec<JointConfig>,
+}
+
+fn default_cycle() -> u32 {
+    1000
+}
+fn default_status() -> u32 {
+    100
+}
+fn default_ceiling() -> f64 {
+    canopen::busload::DEFAULT_CEILING
+}
+fn default_fc() -> f64 {
+    200.0
+}
+
+impl Config {
+    /// Parses and validates TOML text.
+    pub fn from_toml(text: &str) -> Result<Config, ConfigError> {
+        let cfg: Config = toml::from_str(text).map_err(|e| ConfigError::Toml(e.to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Index of the bus called `name`.
+    pub fn bus_index(&self, name: &str) -> Option<usize> {
+        self.buses.iter().position(|b| b.name == name)
+    }
+
+    /// Checks every field; the bus load is checked by [`crate::Bridge::new`].
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        if self.cycle_us < 100 {
+            return Err(field("cycle_us", "must be at least 100 µs"));
+        }
+        if self.status_period_ms == 0 {
+            return Err(field("status_period_ms", "must be positive"));
+        }
+        if !(self.busload_ceiling > 0.0 && self.busload_ceiling <= 1.0) {
+            return Err(field("busload_ceiling", "must be in (0, 1]"));
+        }
+        if !(self.velocity_filter_hz.is_finite() && self.velocity_filter_hz >= 0.0) {
+            return Err(field("velocity_filter_hz", "must be finite and >= 0"));
+        }
+        let t = &self.timeouts;
+        if t.watchdog_us < self.cycle_us as u64 {
+            return Err(field(
+                "timeouts.watchdog_us",
+                "must be at least one cycle (cycle_us)",
+            ));
+        }
+        if t.watchdog_quick_stop_us < t.watchdog_us {
+            return Err(field(
+                "timeouts.watchdog_quick_stop_us",
+                "must be >= timeouts.watchdog_us",
+            ));
+        }
+        if t.heartbeat_producer_ms == 0 {
+            return Err(field("timeouts.heartbeat_producer_ms", "must be positive"));
+        }
+        if t.heartbeat_timeout_ms <= t.heartbeat_producer_ms as u32 {
+            return Err(field(
+                "timeouts.heartbeat_timeout_ms",
+                "must exceed timeouts.heartbeat_producer_ms",
+            ));
+        }
+        if t.boot_timeout_ms == 0 {
+            return Err(field("timeouts.boot_timeout_ms", "must be positive"));
+        }
+        if t.sdo_timeout_ms == 0 {
+            return Err(field("timeouts.sdo_timeout_ms", "must be positive"));
+        }
+        if self.buses.is_empty() {
+            return Err(field("bus", "at least one [[bus]] is needed"));
+        }
+        for (i, b) in self.buses.iter().enumerate() {
+            let f = |n: &str| format!("bus[{i}].{n}");
+            if b.name.is_empty() {
+                return Err(field(f("name"), "must not be empty"));
+            }
+            if self.buses[..i].iter().any(|o| o.name == b.name) {
+                return Err(field(f("name"), format!("`{}` used twice", b.name)));
+            }
+            if b.interface.is_empty() || b.interface.len() >= 16 {
+                return Err(field(f("interface"), "must be 1..15 characters"));
+            }
+            if self.buses[..i].iter().any(|o| o.interface == b.interface) {
+                return Err(field(
+                    f("interface"),
+                    format!("`{}` used twice", b.interface),
+                ));
+            }
+            if !(10_000..=1_000_000).contains(&b.bitrate) {
+                return Err(field(f("bitrate"), "must be 10 kbit/s ..= 1 Mbit/s"));
+            }
+            if let Some(fd) = b.fd
+                && !(b.bitrate..=12_000_000).contains(&fd.data_bitrate)
+            {
+                return Err(field(
+                    f("fd.data_bitrate"),
+                    "must be between the nominal bitrate and 12 Mbit/s",
+                ));
+            }
+        }
+        if self.joints.is_empty() {
+            return Err(field("joint", "at least one [[joint]] is needed"));
+        }
+        for (i, j) in self.joints.iter().enumerate() {
+            let f = |n: &str| format!("joint[{i}].{n}");
+            let pos_finite = |v: f64| v.is_finite() && v > 0.0;
+            if self.bus_index(&j.bus).is_none() {
+                return Err(field(f("bus"), format!("no [[bus]] named `{}`", j.bus)));
+            }
+            if !(1..=127).contains(&j.node) {
+                return Err(field(f("node"), "must be 1..=127"));
+            }
+            if self.joints[..i]
+                .iter()
+                .any(|o| o.bus == j.bus && o.node == j.node)
+            {
+                return Err(field(
+                    f("node"),
+                    format!("node {} used twice on bus `{}`", j.node, j.bus),
+                ));
+            }
+            if !pos_finite(j.rated_torque_nm) || j.rated_torque_nm > 4_000_000.0 {
+                return Err(field(f("rated_torque_nm"), "must be positive and finite"));
+            }
+            if (j.rated_torque_nm * 1000.0).round() < 1.0 {
+                return Err(field(f("rated_torque_nm"), "must be at least 1 mNm"));
+            }
+            if j.counts_per_rev == 0 {
+                return Err(field(f("counts_per_rev"), "must be positive"));
+            }
+            if !pos_finite(j.gear_ratio) {
+                return Err(field(f("gear_ratio"), "must be positive and finite"));
+            }
+            if j.direction != 1 && j.direction != -1 {
+                return Err(field(f("direction"), "must be 1 or -1"));
+            }
+            if !pos_finite(j.max_torque_nm) {
+                return Err(field(f("max_torque_nm"), "must be positive and finite"));
+            }
+            if j.max_torque_nm / j.rated_torque_nm * 1000.0 > i16::MAX as f64 {
+                return Err(field(
+                    f("max_torque_nm"),
+                    "exceeds 32767 per mille of rated_torque_nm",
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const TWO_BUSES: &str = r#"
+        [[bus]]
+        name = "a"
+        interface = "vcan0"
+        [[bus]]
+        name = "b"
+        interface = "vcan1"
+        [[joint]]
+        name = "j1"
+        bus = "a"
+        node = 1
+        rated_torque_nm = 2.0
+        counts_per_rev = 4096
+        max_torque_nm = 4.0
+        [[joint]]
+        name = "j2"
+        bus = "b"
+        node = 1
+        rated_torque_nm = 2.0
+        counts_per_rev = 4096
+        max_torque_nm = 4.0
+        direction = -1
+    "#;
+
+    fn err(text: &str) -> String {
+        Config::from_toml(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn defaults_fill_in() {
+        let c = Config::from_toml(TWO_BUSES).unwrap();
+        assert_eq!(c.cycle_us, 1000);
+        assert_eq!(c.timeouts.watchdog_us, 3000);
+        assert_eq!(c.busload_ceiling, 0.8);
+        assert_eq!(c.buses[0].bitrate, 1_000_000);
+        assert_eq!(c.joints[0].gear_ratio, 1.0);
+        assert_eq!(c.joints[1].direction, -1);
+        assert_eq!(c.bus_index("b"), Some(1));
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cases = [
+            (
+                "node = 1\n        rated",
+                "node = 0\n        rated",
+                "joint[0].node",
+            ),
+            ("direction = -1", "direction = 2", "joint[1].direction"),
+            (
+                "bus = \"b\"",
+                "bus = \"c\"",
+                "joint[1].bus`: no [[bus]] named `c`",
+            ),
+            (
+                "interface = \"vcan1\"",
+                "interface = \"vcan0\"",
+                "bus[1].interface",
+            ),
+            (
+                "max_torque_nm = 4.0\n        [[joint]]",
+                "max_torque_nm = nan\n        [[joint]]",
+                "joint[0].max_torque_nm",
+            ),
+            (
+                "[[bus]]\n        name = \"a\"",
+                "cycle_us = 5\n        [[bus]]\n        name = \"a\"",
+                "cycle_us",
+            ),
+            (
+                "counts_per_rev = 4096\n        max_torque_nm = 4.0\n        direction",
+                "counts_per_rev = 0\n        max_torque_nm = 4.0\n        direction",
+                "joint[1].counts_per_rev",
+            ),
+        ];
+        for (from, to, want) in cases {
+            assert!(TWO_BUSES.contains(from), "{from}");
+            let e = err(&TWO_BUSES.replacen(from, to, 1));
+            assert!(e.contains(want), "{e:?} should name {want}");
+        }
+        // Same node on two buses is fine, twice on one bus is not.
+        let e = err(&TWO_BUSES.replace("bus = \"b\"", "bus = \"a\""));
+        assert!(
+            e.contains("joint[1].node") && e.contains("used twice"),
+            "{e}"
+        );
+        // Unknown keys and wrong types are TOML errors that name the key.
+        let e = err(&TWO_BUSES.replacen("node = 1", "nod = 1", 1));
+        assert!(e.contains("nod"), "{e}");
+        let e = err(&TWO_BUSES.replacen("node = 1", "node = \"x\"", 1));
+        assert!(e.contains("node"), "{e}");
+        let e = err("[timeouts]\nwatchdog_us = 100\n");
+        assert!(e.contains("bus"), "{e}");
+    }
+
+    #[test]
+    fn watchdog_ordering_checked() {
+        let t =
+            format!("[timeouts]\nwatchdog_us = 3000\nwatchdog_quick_stop_us = 2000\n{TWO_BUSES}");
+        assert!(err(&t).contains("timeouts.watchdog_quick_stop_us"));
+        let t = format!("[timeouts]\nwatchdog_us = 500\n{TWO_BUSES}");
+        assert!(err(&t).contains("timeouts.watchdog_us"));
+    }
+}

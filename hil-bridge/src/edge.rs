@@ -1,0 +1,186 @@
+//! LCM message <-> [`Bridge`](crate::Bridge) struct adapters (pure, no IO).
+//!
+//! The joint-status fill reuses the message's `Vec` capacity, so after the first message it
+//! does not allocate.
+
+use crate::bridge::{BridgeStatus, Command, DriveSummary, JointStatus, Mode, Operator};
+use canopen::cia402::State;
+use lcmtypes::hil;
+
+/// A decoded `joint_command` as a core command. Modes other than TORQUE mean zero torque.
+pub fn command(m: &hil::JointCommand) -> Command<'_> {
+    Command {
+        seq: m.seq,
+        session_id: m.session_id,
+        mode: if m.mode == hil::JointCommand::TORQUE {
+            Mode::Torque
+        } else {
+            Mode::ZeroTorque
+        },
+        tau_motor: &m.tau_motor,
+    }
+}
+
+/// The operator command, `None` for an unknown code.
+pub fn operator(m: &hil::OperatorCommand) -> Option<Operator> {
+    match m.command {
+        hil::OperatorCommand::ARM => Some(Operator::Arm),
+        hil::OperatorCommand::DISARM => Some(Operator::Disarm),
+        hil::OperatorCommand::QUICK_STOP => Some(Operator::QuickStop),
+        hil::OperatorCommand::FAULT_RESET => Some(Operator::FaultReset),
+        _ => None,
+    }
+}
+
+/// `joint_status.drive_state` code.
+pub fn drive_state_code(s: DriveSummary) -> i8 {
+    match s {
+        DriveSummary::Disabled => hil::JointStatus::DISABLED,
+        DriveSummary::Ready => hil::JointStatus::READY,
+        DriveSummary::Enabled => hil::JointStatus::ENABLED,
+        DriveSummary::QuickStop => hil::JointStatus::QUICK_STOP,
+        DriveSummary::Fault => hil::JointStatus::FAULT,
+    }
+}
+
+/// `drive_status.cia402_state` code.
+pub fn cia402_code(s: Option<State>) -> i8 {
+    use hil::DriveStatus as D;
+    match s {
+        None => D::UNKNOWN,
+        Some(State::NotReadyToSwitchOn) => D::NOT_READY_TO_SWITCH_ON,
+        Some(State::SwitchOnDisabled) => D::SWITCH_ON_DISABLED,
+        Some(State::ReadyToSwitchOn) => D::READY_TO_SWITCH_ON,
+        Some(State::SwitchedOn) => D::SWITCHED_ON,
+        Some(State::OperationEnabled) => D::OPERATION_ENABLED,
+        Some(State::QuickStopActive) => D::QUICK_STOP_ACTIVE,
+        Some(State::FaultReactionActive) => D::FAULT_REACTION_ACTIVE,
+        Some(State::Fault) => D::FAULT,
+    }
+}
+
+fn fill<T: Copy, U>(dst: &mut Vec<U>, src: &[T], f: impl Fn(T) -> U) {
+    dst.clear();
+    dst.extend(src.iter().map(|&x| f(x)));
+}
+
+/// Writes `s` into `out` (`utime` is the host time of the last TPDO, µs).
+pub fn joint_status(s: &JointStatus, out: &mut hil::JointStatus) {
+    out.utime = s.at.as_micros() as i64;
+    out.seq = s.seq;
+    out.command_seq = s.command_seq;
+    out.session_id = s.session_id;
+    out.num_joints = s.q_motor.len() as i32;
+    fill(&mut out.q_motor, &s.q_motor, |x| x);
+    fill(&mut out.qd_motor, &s.qd_motor, |x| x);
+    fill(&mut out.tau_measured, &s.tau_measured, |x| x);
+    fill(&mut out.tau_commanded, &s.tau_commanded, |x| x);
+    fill(&mut out.drive_state, &s.drive_state, drive_state_code);
+    fill(&mut out.fault_code, &s.fault_code, |c| c as i32);
+}
+
+/// The bridge status message; `overruns` comes from the binary's cycle thread.
+pub fn bridge_status(s: &BridgeStatus, overruns: i64) -> hil::BridgeStatus {
+    hil::BridgeStatus {
+        utime: s.at.as_micros() as i64,
+        seq: s.seq,
+        session_id: s.session_id,
+        overruns,
+        num_drives: s.drives.len() as i32,
+        drives: s
+            .drives
+            .iter()
+            .map(|d| hil::DriveStatus {
+                node_id: d.node as i8,
+                joint: d.joint as i32,
+                cia402_state: cia402_code(d.state),
+                statusword: d.statusword as i32,
+                controlword: d.controlword as i32,
+                error_code: d.error_code as i32,
+                heartbeat_age_us: d.heartbeat_age_us.map_or(-1, |a| a as i64),
+                emcy_count: d.emcy_count as i64,
+                pdo_timeouts: d.missed_feedback as i64,
+                sdo_errors: d.sdo_errors as i64,
+            })
+            .collect(),
+        num_buses: s.buses.len() as i32,
+        buses: s
+            .buses
+            .iter()
+            .map(|b| hil::BusStatus {
+                name: b.name.clone(),
+                state: if b.faulted {
+                    hil::BusStatus::BUS_OFF
+                } else if b.error_frames > 0 {
+                    hil::BusStatus::ERROR_WARNING
+                } else {
+                    hil::BusStatus::ERROR_ACTIVE
+                },
+                load: b.measured_load,
+                rx_frames: b.rx_frames as i64,
+                tx_frames: b.tx_frames as i64,
+                error_frames: b.error_frames as i64,
+                tx_dropped: b.tx_dropped as i64,
+            })
+            .collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lcmtypes::Message;
+
+    #[test]
+    fn command_and_operator_codes() {
+        let m = hil::JointCommand {
+            seq: 7,
+            session_id: 3,
+            mode: hil::JointCommand::TORQUE,
+            num_joints: 2,
+            tau_motor: vec![0.5, -1.0],
+            ..Default::default()
+        };
+        let c = command(&m);
+        assert_eq!((c.seq, c.session_id, c.mode), (7, 3, Mode::Torque));
+        assert_eq!(c.tau_motor, &[0.5, -1.0]);
+        let z = hil::JointCommand { mode: 5, ..m };
+        assert_eq!(command(&z).mode, Mode::ZeroTorque);
+        let op = |c| hil::OperatorCommand {
+            command: c,
+            ..Default::default()
+        };
+        assert_eq!(operator(&op(1)), Some(Operator::Arm));
+        assert_eq!(operator(&op(4)), Some(Operator::FaultReset));
+        assert_eq!(operator(&op(9)), None);
+    }
+
+    #[test]
+    fn joint_status_fills_and_encodes() {
+        let s = JointStatus {
+            at: canopen::Instant::from_micros(1234),
+            seq: 5,
+            command_seq: 4,
+            session_id: 2,
+            q_motor: vec![1.0, 2.0],
+            qd_motor: vec![0.1, 0.2],
+            tau_measured: vec![0.0, -0.5],
+            tau_commanded: vec![0.0, -0.5],
+            drive_state: vec![DriveSummary::Enabled, DriveSummary::Fault],
+            fault_code: vec![0, 0x2310],
+            ..Default::default()
+        };
+        let mut out = hil::JointStatus::default();
+        joint_status(&s, &mut out);
+        assert_eq!(out.utime, 1234);
+        assert_eq!(
+            out.drive_state,
+            vec![hil::JointStatus::ENABLED, hil::JointStatus::FAULT]
+        );
+        assert_eq!(out.fault_code, vec![0, 0x2310]);
+        let mut buf = [0u8; 512];
+        let n = out.encode(&mut buf).unwrap();
+        assert_eq!(hil::JointStatus::decode(&buf[..n]).unwrap(), out);
+        assert_eq!(cia402_code(None), hil::DriveStatus::UNKNOWN);
+    }
+}

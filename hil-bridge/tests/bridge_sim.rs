@@ -1,0 +1,541 @@
+//! The Bridge core against VirtualDrives on two in-memory buses under simulated time:
+//! boot, arming, units, and every safety case of the bridge (issue 7).
+
+mod common;
+
+use canopen::Frame;
+use canopen::cia402::{State, cw};
+use canopen::master::StopCause;
+use common::{CONFIG, Sim};
+use hil_bridge::bridge::{CommandRefused, DriveSummary, OperatorRefused};
+use hil_bridge::{Bridge, Command, Config, ConfigError, Event, Mode, Operator, Trip};
+use std::f64::consts::{FRAC_PI_2, TAU};
+
+fn all_states(sim: &Sim) -> Vec<State> {
+    sim.joints.iter().map(|j| j.drive.state()).collect()
+}
+
+/// Asserts that every drive's last RPDO carries quick stop and zero torque.
+fn assert_all_quick_stopped(sim: &Sim) {
+    for (b, n) in [(0, 1), (0, 2), (1, 1), (1, 2)] {
+        assert_eq!(
+            sim.last_rpdo(b, n),
+            Some((cw::QUICK_STOP, 0)),
+            "bus {b} node {n}"
+        );
+    }
+}
+
+#[test]
+fn boot_then_arm_reaches_operation_enabled_with_a_new_session() {
+    let mut sim = Sim::new();
+    sim.boot();
+    // Booted but not armed: the drives stay in Switch On Disabled.
+    sim.run_ms(20);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::SwitchOnDisabled)
+    );
+    let s1 = sim.arm();
+    assert_eq!(s1, 1);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::OperationEnabled)
+    );
+    assert!(sim.events.contains(&Event::Armed { session_id: 1 }));
+    sim.bridge
+        .handle_operator(sim.now, Operator::Disarm)
+        .unwrap();
+    sim.run_ms(3);
+    assert_eq!(sim.bridge.session_id(), 0);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::SwitchOnDisabled)
+    );
+    assert_eq!(sim.arm(), 2, "every ARM issues a new session id");
+}
+
+#[test]
+fn no_torque_before_arming() {
+    let mut sim = Sim::new();
+    sim.boot();
+    let t0 = sim.now.add_micros(1);
+    for _ in 0..20 {
+        let c = Command {
+            seq: sim.seq + 1,
+            session_id: 0,
+            mode: Mode::Torque,
+            tau_motor: &[1.0; 4],
+        };
+        sim.seq += 1;
+        assert_eq!(
+            sim.bridge.handle_command(sim.now, &c),
+            Err(CommandRefused::NotArmed)
+        );
+        sim.run_ms(1);
+    }
+    let t = sim.torques_since(t0);
+    assert_eq!(t.len(), 80, "4 drives x 20 cycles");
+    assert!(t.iter().all(|&p| p == 0), "{t:?}");
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.applied_torque_permille() == 0)
+    );
+    assert_eq!(sim.bridge.counters().wrong_session, 20);
+}
+
+#[test]
+fn torque_scaling_and_sign_reach_0x6071() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    // j0: 1 Nm / 2 Nm rated = 500; j1 direction -1: -500; j2: 2 / 4 = 500; j3: -(-0.5) / 2 = 250.
+    sim.tau = Some(vec![1.0, 1.0, 2.0, -0.5]);
+    sim.run_ms(2);
+    let applied: Vec<i16> = sim
+        .joints
+        .iter()
+        .map(|j| j.drive.applied_torque_permille())
+        .collect();
+    assert_eq!(applied, vec![500, -500, 500, 250]);
+    assert_eq!(sim.last_rpdo(0, 2), Some((cw::ENABLE_OPERATION, -500)));
+    // The status reports what was sent, in the controller's sign convention.
+    let s = sim.statuses.last().unwrap();
+    assert_eq!(s.tau_commanded, vec![1.0, 1.0, 2.0, -0.5]);
+    // 0x6077 reports the applied torque; the bridge converts it back to controller units.
+    assert_eq!(s.tau_measured, vec![1.0, 1.0, 2.0, -0.5]);
+    assert!(s.drive_state.iter().all(|&d| d == DriveSummary::Enabled));
+}
+
+#[test]
+fn feedback_in_motor_radians_with_direction_gear_and_host_velocity() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    // A constant 4 counts per 1 ms cycle on every drive.
+    let start = 1024;
+    for k in 0..200 {
+        for j in &mut sim.joints {
+            j.counts = Some(start + 4 * k);
+        }
+        sim.run_ms(1);
+    }
+    let s = sim.statuses.last().unwrap();
+    // The drive samples the position set before the SYNC of the cycle that produced it.
+    let counts = (start + 4 * 199) as f64;
+    let rad = counts * TAU / 4096.0;
+    let want_q = [rad, -rad, 10.0 * rad, -rad];
+    for (i, (&q, w)) in s.q_motor.iter().zip(want_q).enumerate() {
+        assert!((q - w).abs() < 1e-9, "joint {i}: q {q} want {w}");
+    }
+    let v = 4000.0 * TAU / 4096.0; // 6.136 rad/s
+    let want_qd = [v, -v, 10.0 * v, -v];
+    for (i, (&qd, w)) in s.qd_motor.iter().zip(want_qd).enumerate() {
+        assert!(
+            (qd - w).abs() < 1e-6 * w.abs(),
+            "joint {i}: qd {qd} want {w}"
+        );
+    }
+    // Sanity of the units: a quarter turn is pi/2.
+    assert!((1024.0 * TAU / 4096.0 - FRAC_PI_2).abs() < 1e-12);
+}
+
+#[test]
+fn out_of_limit_commands_are_clamped_and_reported() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![10.0, -10.0, 1.0, 0.0]);
+    sim.run_ms(5);
+    // max_torque_nm 3 of rated 2 = 1500 per mille; j1's -10 becomes +3 Nm after the sign flip.
+    assert_eq!(sim.last_rpdo(0, 1), Some((cw::ENABLE_OPERATION, 1500)));
+    assert_eq!(sim.last_rpdo(0, 2), Some((cw::ENABLE_OPERATION, 1500)));
+    assert_eq!(sim.bridge.counters().clamped, 10, "2 joints x 5 commands");
+    let clamped: Vec<_> = sim
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::CommandClamped { .. }))
+        .collect();
+    assert_eq!(clamped.len(), 1, "one event per run of clamped commands");
+    assert!(matches!(
+        clamped[0],
+        Event::CommandClamped { joint: 0, requested_nm } if *requested_nm == 10.0
+    ));
+}
+
+#[test]
+fn non_finite_commands_are_refused_and_zero_every_joint() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(3);
+    assert_eq!(sim.joints[0].drive.applied_torque_permille(), 500);
+    sim.tau = Some(vec![1.0, f64::NAN, 1.0, 1.0]);
+    let t0 = sim.now.add_micros(1);
+    sim.run_ms(3);
+    let t = sim.torques_since(t0);
+    assert!(t.iter().all(|&p| p == 0), "{t:?}");
+    assert_eq!(sim.bridge.counters().non_finite, 3);
+    assert!(
+        sim.events
+            .contains(&Event::CommandRefused(CommandRefused::NonFinite(1)))
+    );
+    for bad in [f64::INFINITY, f64::NEG_INFINITY] {
+        assert_eq!(
+            sim.command(&[0.0, 0.0, bad, 0.0]),
+            Err(CommandRefused::NonFinite(2))
+        );
+    }
+    // Finite again: accepted.
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(2);
+    assert_eq!(sim.joints[0].drive.applied_torque_permille(), 500);
+}
+
+#[test]
+fn stale_command_stream_gives_zero_torque_then_quick_stop() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(3);
+    let last_cmd = sim.now;
+    sim.tau = None;
+    sim.run_ms(8);
+    let rpdos = |dt_ms: u64| -> Vec<(u16, i16)> {
+        let t = last_cmd.add_micros(dt_ms * 1000);
+        sim.sent
+            .iter()
+            .filter(|(at, b, f)| *at == t && *b == 0 && f.id() == 0x201)
+            .map(|(_, _, f)| {
+                let d = f.data();
+                (
+                    u16::from_le_bytes([d[0], d[1]]),
+                    i16::from_le_bytes([d[2], d[3]]),
+                )
+            })
+            .collect()
+    };
+    // Ages 1..3 ms: still the last torque. The first cycle older than 3 ms: zero torque.
+    assert_eq!(rpdos(3), vec![(cw::ENABLE_OPERATION, 500)]);
+    assert_eq!(rpdos(4), vec![(cw::ENABLE_OPERATION, 0)]);
+    assert_eq!(rpdos(5), vec![(cw::ENABLE_OPERATION, 0)]);
+    // Older than watchdog_quick_stop_us (5 ms): quick stop on every drive.
+    assert_eq!(rpdos(6), vec![(cw::QUICK_STOP, 0)]);
+    assert_eq!(sim.safety_stops(), vec![Trip::Watchdog]);
+    assert_all_quick_stopped(&sim);
+    assert!(
+        sim.events
+            .iter()
+            .any(|e| matches!(e, Event::CommandStale { age_us: 4000 }))
+    );
+    assert_eq!(sim.bridge.counters().watchdog_cycles, 2);
+}
+
+#[test]
+fn lost_heartbeat_quick_stops_every_drive_on_every_bus() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.joints[3].drive.set_silent(true);
+    let t0 = sim.now;
+    sim.run_ms(300);
+    let stops = sim.safety_stops();
+    assert_eq!(stops.len(), 1, "{stops:?}");
+    let Trip::Drive {
+        bus: 1,
+        node: Some(n),
+        cause: StopCause::HeartbeatLost,
+    } = stops[0]
+    else {
+        panic!("{stops:?}")
+    };
+    assert_eq!(n.get(), 2);
+    assert_all_quick_stopped(&sim);
+    assert_eq!(sim.joints[0].drive.state(), State::QuickStopActive);
+    assert_eq!(sim.joints[0].drive.applied_torque_permille(), 0);
+    assert!(sim.now.micros_since(t0) >= 250_000);
+}
+
+#[test]
+fn drive_fault_and_emcy_quick_stop_every_bus_within_two_cycles() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(2);
+    let t_fault = sim.now;
+    sim.joints[0].drive.raise_fault(sim.now, 0x2310);
+    sim.pump();
+    sim.run_ms(2);
+    let stops = sim.safety_stops();
+    assert!(
+        matches!(
+            stops[..],
+            [Trip::Drive {
+                bus: 0,
+                cause: StopCause::Emergency(0x2310),
+                ..
+            }]
+        ),
+        "{stops:?}"
+    );
+    // The other bus's drives got quick stop in the first cycle after the fault.
+    let first = sim
+        .sent
+        .iter()
+        .find(|(at, b, f)| *at > t_fault && *b == 1 && f.id() == 0x201)
+        .map(|(at, _, f)| {
+            (
+                at.micros_since(t_fault),
+                u16::from_le_bytes([f.data()[0], f.data()[1]]),
+            )
+        });
+    assert_eq!(first, Some((1000, cw::QUICK_STOP)));
+    assert_eq!(sim.joints[2].drive.state(), State::QuickStopActive);
+    let s = sim.statuses.last().unwrap();
+    assert_eq!(s.fault_code[0], 0x2310);
+    assert_eq!(s.drive_state[0], DriveSummary::Fault);
+    assert_eq!(s.session_id, 0);
+}
+
+#[test]
+fn error_frame_on_one_bus_quick_stops_the_other() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(2);
+    // CAN_ERR_BUSOFF class (0x40) as the adapter hands it over.
+    sim.bridge
+        .handle_frame(sim.now, 0, &Frame::error(0x40, &[0; 8]));
+    sim.run_ms(1);
+    assert!(matches!(
+        sim.safety_stops()[..],
+        [Trip::Drive {
+            bus: 0,
+            node: None,
+            cause: StopCause::BusError(0x40)
+        }]
+    ));
+    assert_eq!(sim.last_rpdo(1, 1), Some((cw::QUICK_STOP, 0)));
+    assert_eq!(sim.last_rpdo(1, 2), Some((cw::QUICK_STOP, 0)));
+}
+
+#[test]
+fn adapter_bus_fault_quick_stops_the_other_bus() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.bridge.handle_bus_fault(sim.now, 1);
+    sim.run_ms(1);
+    assert_eq!(sim.safety_stops(), vec![Trip::BusFault { bus: 1 }]);
+    assert_eq!(sim.last_rpdo(0, 1), Some((cw::QUICK_STOP, 0)));
+    sim.run_ms(1);
+    let r = sim
+        .bridge
+        .poll_bridge_status(sim.now.add_micros(1_000_000))
+        .unwrap();
+    assert!(r.buses[1].faulted && !r.buses[0].faulted);
+}
+
+#[test]
+fn nothing_re_enables_itself_fault_reset_and_arm_required() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    let old = sim.bridge.session_id();
+    sim.joints[1].drive.raise_fault(sim.now, 0x7300);
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(500);
+    // Commands keep coming with the old session id: all refused, nothing enabled.
+    let c = Command {
+        seq: 10_000,
+        session_id: old,
+        mode: Mode::Torque,
+        tau_motor: &[0.5; 4],
+    };
+    assert!(matches!(
+        sim.bridge.handle_command(sim.now, &c),
+        Err(CommandRefused::NotArmed)
+    ));
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.state() != State::OperationEnabled)
+    );
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.applied_torque_permille() == 0)
+    );
+    assert!(matches!(
+        sim.bridge.handle_operator(sim.now, Operator::Arm),
+        Err(OperatorRefused::Latched(Trip::Drive { .. }))
+    ));
+    sim.bridge
+        .handle_operator(sim.now, Operator::FaultReset)
+        .unwrap();
+    sim.run_ms(5);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::SwitchOnDisabled),
+        "{:?}",
+        all_states(&sim)
+    );
+    let new = sim.arm();
+    assert!(new > old);
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(2);
+    assert_eq!(sim.joints[0].drive.applied_torque_permille(), 250);
+}
+
+#[test]
+fn wrong_session_and_non_rising_seq_are_refused_and_counted() {
+    let mut sim = Sim::new();
+    let session = sim.boot_and_arm();
+    let at = sim.now;
+    let cmd = |seq, session_id| Command {
+        seq,
+        session_id,
+        mode: Mode::Torque,
+        tau_motor: &[1.0; 4],
+    };
+    let b = &mut sim.bridge;
+    let last = sim.seq;
+    assert!(b.handle_command(at, &cmd(last + 1, session)).is_ok());
+    assert_eq!(
+        b.handle_command(at, &cmd(last + 2, session + 1)),
+        Err(CommandRefused::WrongSession {
+            got: session + 1,
+            current: session
+        })
+    );
+    assert_eq!(
+        b.handle_command(at, &cmd(last + 1, session)),
+        Err(CommandRefused::StaleSeq {
+            got: last + 1,
+            last: last + 1
+        })
+    );
+    assert!(b.handle_command(at, &cmd(last, session)).is_err());
+    let short = Command {
+        seq: last + 5,
+        session_id: session,
+        mode: Mode::Torque,
+        tau_motor: &[1.0; 3],
+    };
+    assert_eq!(
+        b.handle_command(at, &short),
+        Err(CommandRefused::WrongLength { got: 3, want: 4 })
+    );
+    let c = b.counters();
+    assert_eq!((c.wrong_session, c.stale_seq, c.wrong_length), (1, 2, 1));
+    // Gaps in seq are fine (it only has to rise).
+    assert!(b.handle_command(at, &cmd(last + 100, session)).is_ok());
+    // A ZERO_TORQUE command in the session is accepted and sends zero.
+    let z = Command {
+        seq: last + 101,
+        session_id: session,
+        mode: Mode::ZeroTorque,
+        tau_motor: &[1.0; 4],
+    };
+    assert!(b.handle_command(at, &z).is_ok());
+    sim.tau = None;
+    sim.run_ms(1);
+    assert_eq!(sim.last_rpdo(0, 1), Some((cw::ENABLE_OPERATION, 0)));
+}
+
+#[test]
+fn operator_quick_stop_latches() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.bridge
+        .handle_operator(sim.now, Operator::QuickStop)
+        .unwrap();
+    sim.run_ms(2);
+    assert_eq!(sim.safety_stops(), vec![Trip::Operator]);
+    assert_all_quick_stopped(&sim);
+    assert!(sim.bridge.handle_operator(sim.now, Operator::Arm).is_err());
+}
+
+#[test]
+fn config_above_the_bus_load_ceiling_is_refused() {
+    // Four drives on one classic 1 Mbit/s bus at 1 kHz: SYNC 55 + 4 x 95 (RPDO) + 4 x 135
+    // (TPDO) bit times per ms = 97.5 % worst case.
+    let mut four = String::from("[[bus]]\nname = \"a\"\ninterface = \"can0\"\n");
+    for n in 1..=4 {
+        four += &format!(
+            "[[joint]]\nname = \"j{n}\"\nbus = \"a\"\nnode = {n}\nrated_torque_nm = 2.0\n\
+             counts_per_rev = 4096\nmax_torque_nm = 2.0\n"
+        );
+    }
+    let cfg = Config::from_toml(&four).unwrap();
+    let err = Bridge::new(cfg, 1).err().expect("refused");
+    let ConfigError::BusLoad { bus, why } = &err else {
+        panic!("{err}")
+    };
+    assert_eq!(bus, "a");
+    assert!(why.contains("97.") && why.contains("80.0 %"), "{why}");
+    // The shipped two-bus layout is below: 2 drives = 51.5 % + heartbeats.
+    let b = Bridge::new(Config::from_toml(CONFIG).unwrap(), 1).unwrap();
+    for (_, load) in b.worst_case_loads() {
+        assert!((0.515..0.52).contains(&load), "{load}");
+    }
+    // A lower ceiling refuses the two-bus layout too.
+    let low = format!("busload_ceiling = 0.5\n{CONFIG}");
+    assert!(Bridge::new(Config::from_toml(&low).unwrap(), 1).is_err());
+}
+
+#[test]
+fn every_cycle_has_fresh_feedback_and_status_counts_missing_tpdos() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.1; 4]);
+    let (c0, f0, n0) = (
+        sim.bridge.counters().cycles,
+        sim.bridge.counters().fresh_cycles,
+        sim.statuses.len(),
+    );
+    sim.run_ms(1000);
+    let c = sim.bridge.counters();
+    assert_eq!(c.cycles - c0, 1000);
+    assert_eq!(c.fresh_cycles - f0, 1000);
+    assert_eq!(sim.statuses.len() - n0, 1000, "one status per cycle");
+    // Five lost TPDOs of one drive: five statuses with that joint stale, the others fresh.
+    sim.joints[2].drive.inject_drop_tx(5);
+    let n1 = sim.statuses.len();
+    sim.run_ms(20);
+    let stale: Vec<_> = sim.statuses[n1..].iter().filter(|s| !s.fresh[2]).collect();
+    assert_eq!(stale.len(), 5);
+    assert!(stale.iter().all(|s| s.fresh[0] && s.fresh[1] && s.fresh[3]));
+    let seqs: Vec<i64> = sim.statuses[n1..].iter().map(|s| s.seq).collect();
+    assert!(
+        seqs.windows(2).all(|w| w[1] == w[0] + 1),
+        "status seq rises by one"
+    );
+}
+
+#[test]
+fn bridge_status_reports_loads_heartbeats_and_counters() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.1; 4]);
+    sim.run_ms(200);
+    // Drain the report that was due during boot, then measure one 100 ms window.
+    let _ = sim.bridge.poll_bridge_status(sim.now);
+    sim.run_ms(100);
+    let r = sim.bridge.poll_bridge_status(sim.now).expect("due").clone();
+    assert!(
+        sim.bridge.poll_bridge_status(sim.now).is_none(),
+        "once per period"
+    );
+    assert_eq!(r.session_id, 1);
+    for b in &r.buses {
+        // Every frame counted at its worst-case length: matches the configured layout.
+        assert!((b.measured_load - b.worst_case_load).abs() < 0.01, "{b:?}");
+        assert!(b.tx_frames > 0 && b.rx_frames > 0 && b.error_frames == 0);
+    }
+    for d in &r.drives {
+        assert_eq!(d.state, Some(State::OperationEnabled));
+        assert_eq!(d.controlword, cw::ENABLE_OPERATION);
+        assert!(d.heartbeat_age_us.unwrap() <= 100_000, "{d:?}");
+    }
+}
