@@ -28,6 +28,14 @@
 //! [`Lcm::publish`] encodes into a buffer kept in the handle and reuses a NUL-terminated
 //! channel buffer, so after the first message of the largest size nothing is allocated.
 //!
+//! # liblcm 1.3.1 behaviour the tests pin down
+//!
+//! - Queue capacity ([`Lcm::set_queue_capacity`]) is enforced by udpm only, which keeps
+//!   capacity + 1 messages; memq queues without limit.
+//! - The file:// reader reports playback time as `recv_utime`, not the logged timestamp.
+//! - lcm-logger keeps the default queue of 30 and drops bursts beyond it, and flushes its file
+//!   only when a message arrives after the flush interval.
+//!
 //! # URLs
 //!
 //! [`DEFAULT_URL`] is udpm with ttl=0 (never leaves the host); [`MEMQ_URL`] is an in-process

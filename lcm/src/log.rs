@@ -47,16 +47,22 @@ impl LogEvent {
 /// What went wrong while reading or writing a log.
 #[derive(Debug, thiserror::Error)]
 pub enum LogErrorKind {
+    /// The file could not be opened, read or written.
     #[error("I/O error: {0}")]
     Io(#[from] io::Error),
+    /// The event does not start with [`SYNC_WORD`]: not a log, or corrupt.
     #[error("bad sync word {found:#010x} (expected 0xeda1da01)")]
     BadSync { found: u32 },
+    /// The stream ended inside an event (e.g. a logger killed mid-write).
     #[error("file ends inside an event ({needed} more bytes expected)")]
     Truncated { needed: usize },
+    /// Channel length outside 1..=[`MAX_LOG_CHANNEL_LEN`].
     #[error("invalid channel length {0}")]
     ChannelLength(i64),
+    /// Data length negative or above [`MAX_LOG_DATA_LEN`].
     #[error("invalid data length {0}")]
     DataLength(i64),
+    /// The channel bytes are not UTF-8.
     #[error("channel name is not UTF-8")]
     ChannelNotUtf8,
 }
@@ -65,8 +71,11 @@ pub enum LogErrorKind {
 #[derive(Debug, thiserror::Error)]
 #[error("{}: event at byte {offset}: {kind}", path.as_ref().map_or("<log>".into(), |p| p.display().to_string()))]
 pub struct LogError {
+    /// The log file, when the reader or writer was opened from a path.
     pub path: Option<PathBuf>,
+    /// Byte offset of the start of the event concerned.
     pub offset: u64,
+    /// What went wrong.
     #[source]
     pub kind: LogErrorKind,
 }
