@@ -539,3 +539,18 @@ fn bridge_status_reports_loads_heartbeats_and_counters() {
         assert!(d.heartbeat_age_us.unwrap() <= 100_000, "{d:?}");
     }
 }
+
+#[test]
+fn shipped_configs_load_and_fit_the_ceiling() {
+    for (file, buses, joints) in [("bridge.toml", 2, 6), ("bridge-planar2dof.toml", 1, 2)] {
+        let path = format!("{}/{file}", env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(&path).unwrap();
+        let cfg = Config::from_toml(&text).unwrap_or_else(|e| panic!("{path}: {e}"));
+        let b = Bridge::new(cfg, 1).unwrap_or_else(|e| panic!("{path}: {e}"));
+        assert_eq!((b.num_buses(), b.num_joints()), (buses, joints));
+        // Three drives per classic bus: 55 + 3 x 95 + 3 x 135 bit times per ms + heartbeats.
+        for (_, load) in b.worst_case_loads() {
+            assert!(load < 0.8, "{file}: {load}");
+        }
+    }
+}
