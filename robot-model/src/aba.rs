@@ -2,7 +2,7 @@
 
 use nalgebra::{DVector, Vector3};
 
-use crate::data::{Data, body_placements, joint_force, joint_motion, to_link};
+use crate::data::{Data, joint_force, joint_motion, joint_placements, to_link};
 use crate::error::{Result, check_len};
 use crate::model::{Coordinates, Model};
 use crate::spatial::{Force, Motion};
@@ -32,7 +32,7 @@ pub fn aba<'d>(
         };
     }
     let w = &mut data.w;
-    body_placements(model, w, &data.ql);
+    joint_placements(model, w, &data.ql);
     for i in 0..n {
         let vj = joint_motion(model, i, data.qdl[i]);
         let v = match model.joints[i].parent {

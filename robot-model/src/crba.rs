@@ -2,9 +2,10 @@
 
 use nalgebra::DMatrix;
 
-use crate::data::{Data, body_placements, joint_force, joint_motion, to_link};
+use crate::data::{Data, joint_force, joint_placements, to_link};
 use crate::error::{Result, check_len};
-use crate::model::{Coordinates, Model};
+use crate::model::{Coordinates, JointKind, Model};
+use crate::spatial::RigidSum;
 
 /// Mass matrix M(q), full symmetric. In motor coordinates `M_motor = N^-1 M_link N^-1 +
 /// diag(J_rotor)`; in link coordinates the rigid links only. Writes and returns
@@ -19,14 +20,18 @@ pub fn crba<'d>(
     check_len("q", n, q.len())?;
     to_link(model, coords, q, &mut data.ql);
     let w = &mut data.w;
-    body_placements(model, w, &data.ql);
+    joint_placements(model, w, &data.ql);
     for i in 0..n {
-        w.ia[i] = model.inertias[i].to_articulated();
+        w.yc[i] = RigidSum::from(&model.inertias[i]);
     }
     let m = &mut data.mass_matrix;
     for i in (0..n).rev() {
         // Composite inertia of the subtree of i is complete here (children have larger index).
-        let mut f = w.ia[i].mul_motion(&joint_motion(model, i, 1.0));
+        let joint = &model.joints[i];
+        let mut f = match joint.kind {
+            JointKind::Revolute => w.yc[i].mul_rotation(&joint.axis),
+            JointKind::Prismatic => w.yc[i].mul_translation(&joint.axis),
+        };
         let mut mii = joint_force(model, i, &f);
         if coords == Coordinates::Motor {
             mii += model.armature_link[i];
@@ -41,8 +46,8 @@ pub fn crba<'d>(
             m[(j, i)] = mij;
         }
         if let Some(p) = model.joints[i].parent {
-            let up = w.ia[i].to_parent(&w.li_m_i[i]);
-            w.ia[p].add_assign(&up);
+            let yi = w.yc[i];
+            w.yc[p].add_from_child(&yi, &w.li_m_i[i]);
         }
     }
     if coords == Coordinates::Motor {

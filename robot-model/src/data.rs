@@ -1,9 +1,9 @@
 //! Preallocated workspace for all algorithms: build once with [`Data::new`], reuse every cycle.
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, Matrix3};
 
-use crate::model::{Coordinates, JointKind, Model};
-use crate::spatial::{ArtInertia, Force, Motion, Se3};
+use crate::model::{AxisKind, Coordinates, JointKind, Model};
+use crate::spatial::{ArtInertia, Force, Motion, RigidSum, Se3};
 
 /// Per-body scratch of the recursive algorithms.
 #[derive(Clone, Debug)]
@@ -17,6 +17,7 @@ pub(crate) struct Work {
     pub f: Vec<Force>,
     pub bias: Vec<Motion>,
     pub ia: Vec<ArtInertia>,
+    pub yc: Vec<RigidSum>,
     pub pa: Vec<Force>,
     pub u: Vec<Force>,
     pub d_inv: Vec<f64>,
@@ -65,6 +66,7 @@ impl Data {
                 f: vec![Force::zero(); n],
                 bias: vec![Motion::zero(); n],
                 ia: vec![ArtInertia::default(); n],
+                yc: vec![RigidSum::default(); n],
                 pa: vec![Force::zero(); n],
                 u: vec![Force::zero(); n],
                 d_inv: vec![0.0; n],
@@ -92,8 +94,9 @@ impl Data {
         &self.o_m_f[f.0]
     }
 
-    /// Placement of body `i` (the child link of joint i) in the root frame, as of the last call
-    /// that ran forward kinematics.
+    /// Placement of body `i` (the child link of joint i) in the root frame, as of the last
+    /// [`crate::forward_kinematics`], [`crate::frame_jacobian`], [`crate::frame_jdot_qd`] or
+    /// [`crate::potential_energy`] call (the dynamics calls skip it).
     pub fn body_placement(&self, i: usize) -> &Se3 {
         &self.w.o_m_i[i]
     }
@@ -138,19 +141,57 @@ pub(crate) fn joint_force(model: &Model, i: usize, f: &Force) -> f64 {
     }
 }
 
+/// Rotation of joint `i` by `q` about its axis (no origin rotation).
+#[inline]
+fn joint_rotation(model: &Model, i: usize, q: f64) -> Matrix3<f64> {
+    let fast = &model.fast[i];
+    let t = match fast.axis {
+        AxisKind::X(s) | AxisKind::Y(s) | AxisKind::Z(s) => s * q,
+        AxisKind::General => q,
+    };
+    let (s, c) = t.sin_cos();
+    match fast.axis {
+        AxisKind::X(_) => Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c),
+        AxisKind::Y(_) => Matrix3::new(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c),
+        AxisKind::Z(_) => Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0),
+        AxisKind::General => Se3::rotation(&model.joints[i].axis, q),
+    }
+}
+
+/// Placement of body `i` in its parent for link-side `q`.
+#[inline]
+pub(crate) fn joint_placement(model: &Model, i: usize, q: f64) -> Se3 {
+    let j = &model.joints[i];
+    match j.kind {
+        JointKind::Revolute => {
+            let r = joint_rotation(model, i, q);
+            Se3 {
+                rot: if model.fast[i].origin_rot_identity {
+                    r
+                } else {
+                    j.origin.rot * r
+                },
+                trans: j.origin.trans,
+            }
+        }
+        JointKind::Prismatic => Se3 {
+            rot: j.origin.rot,
+            trans: j.origin.trans + j.origin.rot * (j.axis * q),
+        },
+    }
+}
+
+/// Joint placements `li_m_i` only (what the dynamics recursions need).
+pub(crate) fn joint_placements(model: &Model, w: &mut Work, q: &[f64]) {
+    for (i, (m, &qi)) in w.li_m_i.iter_mut().zip(q).enumerate() {
+        *m = joint_placement(model, i, qi);
+    }
+}
+
 /// Joint placements `li_m_i` and root placements `o_m_i` for link-side `q`.
 pub(crate) fn body_placements(model: &Model, w: &mut Work, q: &[f64]) {
     for (i, j) in model.joints.iter().enumerate() {
-        let local = match j.kind {
-            JointKind::Revolute => Se3 {
-                rot: j.origin.rot * Se3::rotation(&j.axis, q[i]),
-                trans: j.origin.trans,
-            },
-            JointKind::Prismatic => Se3 {
-                rot: j.origin.rot,
-                trans: j.origin.trans + j.origin.rot * (j.axis * q[i]),
-            },
-        };
+        let local = joint_placement(model, i, q[i]);
         w.li_m_i[i] = local;
         w.o_m_i[i] = match j.parent {
             Some(p) => w.o_m_i[p].compose(&local),

@@ -1,6 +1,6 @@
 //! Kinetic and potential energy, for conservation checks and plant bookkeeping.
 
-use crate::data::{Data, body_placements, joint_motion, to_link};
+use crate::data::{Data, body_placements, joint_motion, joint_placements, to_link};
 use crate::error::{Result, check_len};
 use crate::model::{Coordinates, Model};
 
@@ -17,7 +17,7 @@ pub fn kinetic_energy(
     to_link(model, coords, q, &mut data.ql);
     to_link(model, coords, qd, &mut data.qdl);
     let w = &mut data.w;
-    body_placements(model, w, &data.ql);
+    joint_placements(model, w, &data.ql);
     let mut e = 0.0;
     for i in 0..model.nv() {
         let vj = joint_motion(model, i, data.qdl[i]);

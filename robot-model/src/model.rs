@@ -111,6 +111,45 @@ pub struct Frame {
     pub placement: Se3,
 }
 
+/// Joint axis along a coordinate axis (with sign) or general, to build rotations cheaply.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum AxisKind {
+    X(f64),
+    Y(f64),
+    Z(f64),
+    General,
+}
+
+/// Precomputed facts about a joint that let the recursions skip work.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct FastJoint {
+    pub axis: AxisKind,
+    /// The joint origin has no rotation, so `li_M_i.rot` is the joint rotation alone.
+    pub origin_rot_identity: bool,
+}
+
+pub(crate) fn fast_joints(joints: &[Joint]) -> Vec<FastJoint> {
+    joints
+        .iter()
+        .map(|j| {
+            let a = j.axis;
+            let axis = if a.y == 0.0 && a.z == 0.0 && a.x.abs() == 1.0 {
+                AxisKind::X(a.x)
+            } else if a.x == 0.0 && a.z == 0.0 && a.y.abs() == 1.0 {
+                AxisKind::Y(a.y)
+            } else if a.x == 0.0 && a.y == 0.0 && a.z.abs() == 1.0 {
+                AxisKind::Z(a.z)
+            } else {
+                AxisKind::General
+            };
+            FastJoint {
+                axis,
+                origin_rot_identity: j.origin.rot == nalgebra::Matrix3::identity(),
+            }
+        })
+        .collect()
+}
+
 /// Index of a frame in [`Model::frames`], looked up once with [`Model::frame_id`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct FrameId(pub(crate) usize);
@@ -134,6 +173,8 @@ pub struct Model {
     pub(crate) gravity: Vector3<f64>,
     /// `gear_ratio^2 * rotor_inertia` per joint: rotor inertia reflected to the link side.
     pub(crate) armature_link: Vec<f64>,
+    /// Per-joint shortcuts for the inner loops, derived from `joints` by [`Model::cache`].
+    pub(crate) fast: Vec<FastJoint>,
     pub(crate) source_name: String,
 }
 

@@ -50,7 +50,7 @@ impl Model {
             };
             match lock_q[i] {
                 Some(q) => {
-                    let local = joint_placement(j, q);
+                    let local = crate::data::joint_placement(self, i, q);
                     eff.push((pb, pp.compose(&local)));
                 }
                 None => {
@@ -81,6 +81,7 @@ impl Model {
                 None => f.clone(),
             })
             .collect();
+        let fast = crate::model::fast_joints(&joints);
         Ok(Model {
             name: format!("{} (reduced)", self.name),
             root_link: self.root_link.clone(),
@@ -88,22 +89,10 @@ impl Model {
             inertias,
             frames,
             gravity: self.gravity,
+            fast,
             armature_link: armature,
             source_name: self.source_name.clone(),
         })
-    }
-}
-
-fn joint_placement(j: &Joint, q: f64) -> Se3 {
-    match j.kind {
-        crate::model::JointKind::Revolute => Se3 {
-            rot: j.origin.rot * Se3::rotation(&j.axis, q),
-            trans: j.origin.trans,
-        },
-        crate::model::JointKind::Prismatic => Se3 {
-            rot: j.origin.rot,
-            trans: j.origin.trans + j.origin.rot * (j.axis * q),
-        },
     }
 }
 

@@ -3,7 +3,7 @@
 
 use nalgebra::{DMatrix, DVector, Vector3};
 
-use crate::data::{Data, Work, body_placements, joint_force, joint_motion, to_link};
+use crate::data::{Data, Work, joint_force, joint_motion, joint_placements, to_link};
 use crate::error::{Result, check_len};
 use crate::model::{Coordinates, Model};
 use crate::spatial::Motion;
@@ -86,7 +86,7 @@ pub fn rnea<'d>(
     to_link(model, coords, q, &mut data.ql);
     to_link(model, coords, qd, &mut data.qdl);
     to_link(model, coords, qdd, &mut data.qddl);
-    body_placements(model, &mut data.w, &data.ql);
+    joint_placements(model, &mut data.w, &data.ql);
     rnea_passes(
         model,
         &mut data.w,
@@ -112,7 +112,7 @@ pub fn nonlinear_effects<'d>(
     check_len("qd", model.nv(), qd.len())?;
     to_link(model, coords, q, &mut data.ql);
     to_link(model, coords, qd, &mut data.qdl);
-    body_placements(model, &mut data.w, &data.ql);
+    joint_placements(model, &mut data.w, &data.ql);
     rnea_passes(
         model,
         &mut data.w,
@@ -135,7 +135,7 @@ pub fn gravity<'d>(
 ) -> Result<&'d DVector<f64>> {
     check_len("q", model.nv(), q.len())?;
     to_link(model, coords, q, &mut data.ql);
-    body_placements(model, &mut data.w, &data.ql);
+    joint_placements(model, &mut data.w, &data.ql);
     rnea_passes(
         model,
         &mut data.w,
@@ -168,7 +168,7 @@ pub fn coriolis_matrix<'d>(
     check_len("qd", n, qd.len())?;
     to_link(model, coords, q, &mut data.ql);
     to_link(model, coords, qd, &mut data.qdl);
-    body_placements(model, &mut data.w, &data.ql);
+    joint_placements(model, &mut data.w, &data.ql);
     let scale = data.qdl.iter().fold(0.0f64, |m, x| m.max(x.abs())).max(1.0);
     for j in 0..n {
         data.tmp_a.copy_from_slice(&data.qdl);

@@ -255,6 +255,78 @@ impl Inertia {
     }
 }
 
+/// Rigid inertia as mass, first moment `h = m c` and rotational inertia about the frame origin:
+/// the cheapest form to move between frames and to sum, used for CRBA's composite inertias.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RigidSum {
+    /// Mass.
+    pub mass: f64,
+    /// First moment of mass `m c`.
+    pub h: Vector3<f64>,
+    /// Rotational inertia about the frame origin.
+    pub i_o: Matrix3<f64>,
+}
+
+impl Default for RigidSum {
+    fn default() -> Self {
+        Self {
+            mass: 0.0,
+            h: Vector3::zeros(),
+            i_o: Matrix3::zeros(),
+        }
+    }
+}
+
+impl From<&Inertia> for RigidSum {
+    fn from(i: &Inertia) -> Self {
+        Self {
+            mass: i.mass,
+            h: i.com * i.mass,
+            i_o: i.i_origin(),
+        }
+    }
+}
+
+impl RigidSum {
+    /// Momentum of a pure rotation about `axis` through the origin at unit rate.
+    #[inline]
+    pub fn mul_rotation(&self, axis: &Vector3<f64>) -> Force {
+        Force {
+            n: self.i_o * axis,
+            f: axis.cross(&self.h),
+        }
+    }
+
+    /// Momentum of a pure translation along `axis` at unit rate.
+    #[inline]
+    pub fn mul_translation(&self, axis: &Vector3<f64>) -> Force {
+        Force {
+            n: self.h.cross(axis),
+            f: axis * self.mass,
+        }
+    }
+
+    /// Adds `other`, given in the child frame b, to `self` in the parent frame a (`x = a_M_b`).
+    /// Parallel-axis shift: `I_o' = R I_o R^T + 2 (h_r . p) I - p h_r^T - h_r p^T + m (|p|^2 I - p p^T)`.
+    #[inline]
+    pub fn add_from_child(&mut self, other: &RigidSum, x: &Se3) {
+        let r = &x.rot;
+        let p = &x.trans;
+        let hr = r * other.h;
+        let m = other.mass;
+        let mut io = r * other.i_o * r.transpose();
+        let diag = 2.0 * hr.dot(p) + m * p.norm_squared();
+        let cross = p * hr.transpose();
+        io += Matrix3::from_diagonal_element(diag)
+            - cross
+            - cross.transpose()
+            - p * p.transpose() * m;
+        self.mass += m;
+        self.h += hr + p * m;
+        self.i_o += io;
+    }
+}
+
 /// Symmetric 6x6 spatial inertia in blocks `[a b; b^T c]` (angular first), used by ABA.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ArtInertia {
@@ -346,6 +418,31 @@ mod tests {
         assert!((direct.a - blocks.a).norm() < 1e-12);
         assert!((direct.b - blocks.b).norm() < 1e-12);
         assert!((direct.c - blocks.c).norm() < 1e-12);
+    }
+
+    #[test]
+    fn rigid_sum_transform_matches_inertia_transform() {
+        let i = sample_inertia();
+        let x = sample_se3();
+        let mut acc = RigidSum::default();
+        acc.add_from_child(&RigidSum::from(&i), &x);
+        let direct = RigidSum::from(&x.act_inertia(&i));
+        assert!((acc.mass - direct.mass).abs() < 1e-15);
+        assert!((acc.h - direct.h).norm() < 1e-12);
+        assert!((acc.i_o - direct.i_o).norm() < 1e-12);
+        let a = Vector3::new(0.0, 0.6, 0.8);
+        let f1 = direct.mul_rotation(&a);
+        let f2 = x.act_inertia(&i).mul_motion(&Motion {
+            w: a,
+            v: Vector3::zeros(),
+        });
+        assert!((f1.n - f2.n).norm() < 1e-12 && (f1.f - f2.f).norm() < 1e-12);
+        let f3 = direct.mul_translation(&a);
+        let f4 = x.act_inertia(&i).mul_motion(&Motion {
+            w: Vector3::zeros(),
+            v: a,
+        });
+        assert!((f3.n - f4.n).norm() < 1e-12 && (f3.f - f4.f).norm() < 1e-12);
     }
 
     #[test]

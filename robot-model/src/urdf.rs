@@ -377,6 +377,7 @@ fn build(robot: &urdf_rs::Robot, src: &str) -> Result<Model> {
         }
     }
     let armature_link = vec![0.0; joints.len()];
+    let fast = crate::model::fast_joints(&joints);
     Ok(Model {
         name: robot.name.clone(),
         root_link: robot.links[root].name.clone(),
@@ -384,6 +385,7 @@ fn build(robot: &urdf_rs::Robot, src: &str) -> Result<Model> {
         inertias,
         frames,
         gravity: Vector3::new(0.0, 0.0, -9.81),
+        fast,
         armature_link,
         source_name: src.to_string(),
     })
