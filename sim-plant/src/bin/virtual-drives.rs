@@ -1,0 +1,509 @@
+//! `virtual-drives`: one CiA 402 servo drive ([`canopen::drive::VirtualDrive`]) per joint of a
+//! sim-plant scenario, served on SocketCAN, with the plant physics stepped in real time at
+//! 1 kHz on absolute CLOCK_MONOTONIC deadlines.
+//!
+//! Wiring: joint `i` is node `i + 1`; joints are split evenly over the interfaces (default
+//! `vcan0` for up to three joints, `vcan0,vcan1` above: nodes 1-3 and 4-6 for six joints).
+//! Each drive's 0x6076 rated torque is the joint's motor torque limit, so 1000 per mille is the
+//! plant's saturation. Between physics steps the process waits on all sockets with `ppoll` and
+//! hands every frame to the drives at once, so a SYNC is answered within microseconds; the
+//! drives apply their latched RPDOs at SYNC and the torque they apply is held by the plant over
+//! the following 1 ms steps (zero-order hold). The plant's quantized encoder angle, filtered
+//! velocity and saturated torque are the drives' 0x6064/0x606C/0x6077.
+//!
+//! Fault injection (`--inject`, repeatable) at a SYNC count of the node's bus or at a time:
+//! `sync:<n>:<node>:<action>` or `ms:<t>:<node>:<action>`, action one of `drop-tx=<frames>`,
+//! `drop-rx=<frames>`, `delay-tx=<us>` (0 ends it), `silent`, `talk`, `fault=<code>`,
+//! `corrupt=<frames>` (bits flipped), `truncate=<frames>` (last byte dropped).
+//!
+//! `--trace FILE` records, per drive and SYNC, what the plant got and what the drive sent back
+//! (written at exit; the buffer is allocated up front, nothing allocates in the loop).
+//! `--exit-after-sync-silence-ms` ends the process when the master stops sending SYNC.
+
+use std::f64::consts::TAU;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use can_linux::{CanLinux, Poller, clock};
+use canopen::Instant;
+use canopen::bus::CanBus;
+use canopen::cia301::{NodeId, SYNC_ID};
+use canopen::drive::{Corruption, DriveConfig, PlantFeedback, VirtualDrive};
+use clap::Parser;
+use sim_plant::plant::Plant;
+use sim_plant::scenario::{Scenario, ScenarioError};
+
+#[derive(Parser, Debug)]
+#[command(about = "CiA 402 virtual servo drives on SocketCAN, driven by the sim-plant physics")]
+struct Args {
+    /// Scenario TOML (see sim-plant/scenarios/).
+    scenario: PathBuf,
+    /// CAN interfaces, comma separated (default: vcan0, or vcan0,vcan1 above three joints).
+    #[arg(long, value_delimiter = ',')]
+    ifaces: Vec<String>,
+    /// CAN FD PDOs (interfaces need mtu 72), with bit-rate switch.
+    #[arg(long)]
+    fd: bool,
+    /// Stop after this many seconds (default: run until killed).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Fault injection, repeatable: `sync:<n>:<node>:<action>` or `ms:<t>:<node>:<action>`.
+    #[arg(long)]
+    inject: Vec<String>,
+    /// Write a per-SYNC trace (node, sync, target, applied, plant torque, position) at exit.
+    #[arg(long)]
+    trace: Option<PathBuf>,
+    /// SYNC loss after this many communication cycle periods (0x1006) without SYNC.
+    #[arg(long, default_value_t = 3)]
+    sync_loss_cycles: u32,
+    /// Exit once SYNC has been seen and then stayed away this long, ms (for test masters).
+    #[arg(long)]
+    exit_after_sync_silence_ms: Option<u64>,
+    /// Run under SCHED_FIFO at this priority (inside the test guest).
+    #[arg(long)]
+    rt_priority: Option<i32>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum When {
+    Sync(u64),
+    Ms(u64),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Action {
+    DropTx(u32),
+    DropRx(u32),
+    DelayTx(u64),
+    Silent(bool),
+    Fault(u16),
+    Corrupt(u32, Corruption),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Injection {
+    when: When,
+    node: u8,
+    action: Action,
+    done: bool,
+}
+
+fn parse_int(s: &str, what: &str, spec: &str) -> anyhow::Result<u64> {
+    let r = match s.strip_prefix("0x") {
+        Some(h) => u64::from_str_radix(h, 16),
+        None => s.parse(),
+    };
+    r.with_context(|| format!("--inject {spec:?}: {what} {s:?} is not a number"))
+}
+
+fn parse_injection(spec: &str) -> anyhow::Result<Injection> {
+    let parts: Vec<&str> = spec.split(':').collect();
+    let [kind, at, node, action] = parts[..] else {
+        bail!("--inject {spec:?}: want sync:<n>:<node>:<action> or ms:<t>:<node>:<action>");
+    };
+    let at = parse_int(at, "time", spec)?;
+    let when = match kind {
+        "sync" => When::Sync(at),
+        "ms" => When::Ms(at),
+        k => bail!("--inject {spec:?}: {k:?} is neither `sync` nor `ms`"),
+    };
+    let node = parse_int(node, "node", spec)?;
+    if !(1..=127).contains(&node) {
+        bail!("--inject {spec:?}: node {node} not in 1..=127");
+    }
+    let (name, arg) = action.split_once('=').unwrap_or((action, ""));
+    let n = || -> anyhow::Result<u64> { parse_int(arg, name, spec) };
+    let small = |v: u64| -> anyhow::Result<u32> {
+        u32::try_from(v).with_context(|| format!("--inject {spec:?}: {v} too large"))
+    };
+    let action = match name {
+        "drop-tx" => Action::DropTx(small(n()?)?),
+        "drop-rx" => Action::DropRx(small(n()?)?),
+        "delay-tx" => Action::DelayTx(n()?),
+        "silent" => Action::Silent(true),
+        "talk" => Action::Silent(false),
+        "fault" => Action::Fault(
+            u16::try_from(n()?)
+                .with_context(|| format!("--inject {spec:?}: code exceeds 16 bits"))?,
+        ),
+        "corrupt" => Action::Corrupt(small(n()?)?, Corruption::FlipBits),
+        "truncate" => Action::Corrupt(small(n()?)?, Corruption::Truncate),
+        a => bail!(
+            "--inject {spec:?}: unknown action {a:?} (drop-tx, drop-rx, delay-tx, silent, talk, \
+             fault, corrupt, truncate)"
+        ),
+    };
+    Ok(Injection {
+        when,
+        node: node as u8,
+        action,
+        done: false,
+    })
+}
+
+/// One row of the trace: the state of one drive right after it handled a SYNC.
+#[derive(Clone, Copy, Debug, Default)]
+struct TraceRow {
+    node: u8,
+    /// SYNCs seen on this drive's bus so far, this one included (1 = the first).
+    sync: u64,
+    t_us: u64,
+    /// 0x6071 as latched from the RPDO, per mille.
+    target: i16,
+    /// Torque the power stage applies from this SYNC on, per mille (clamped by 0x6072).
+    applied: i16,
+    /// The same in Nm: what the plant gets in its next steps.
+    tau_nm: f64,
+    /// Encoder position sampled into the TPDO, counts.
+    position: i32,
+    statusword: u16,
+}
+
+struct Joint {
+    drive: VirtualDrive,
+    bus: usize,
+    counts_per_rad: f64,
+    rated_nm: f64,
+}
+
+fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let injections = args
+        .inject
+        .iter()
+        .map(|s| parse_injection(s))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    run(args, injections)
+}
+
+fn load_plant(path: &std::path::Path) -> anyhow::Result<Plant> {
+    let s = Scenario::load(path)?;
+    let read = |p: &std::path::Path| {
+        std::fs::read_to_string(p).map_err(|source| ScenarioError::Read {
+            path: p.to_owned(),
+            source,
+        })
+    };
+    let urdf = read(&s.robot.urdf)?;
+    let drives_path = s
+        .robot
+        .drives
+        .clone()
+        .unwrap_or_else(|| s.robot.urdf.with_file_name("drives.toml"));
+    let drives = if s.robot.drives.is_some() || drives_path.exists() {
+        Some(read(&drives_path)?)
+    } else {
+        None
+    };
+    let name = s.robot.urdf.display().to_string();
+    Plant::new(&urdf, drives.as_deref(), &name, &s.plant, &s.initial)
+        .with_context(|| format!("building the plant of {}", path.display()))
+}
+
+fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
+    let mut plant = load_plant(&args.scenario)?;
+    let n = plant.nv();
+    if n == 0 || n > 127 {
+        bail!("{}: {n} joints, want 1..=127", args.scenario.display());
+    }
+    let ifaces = if args.ifaces.is_empty() {
+        if n <= 3 {
+            vec!["vcan0".to_string()]
+        } else {
+            vec!["vcan0".to_string(), "vcan1".to_string()]
+        }
+    } else {
+        args.ifaces.clone()
+    };
+    if ifaces.len() > n {
+        bail!("--ifaces: {} interfaces for {n} joints", ifaces.len());
+    }
+    let per_bus = n.div_ceil(ifaces.len());
+    let mut buses = ifaces
+        .iter()
+        .map(|i| CanLinux::open(i, args.fd))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut joints = Vec::with_capacity(n);
+    for (i, j) in plant.model().joints().iter().enumerate() {
+        let node = NodeId::new(i as u8 + 1).map_err(|e| anyhow::anyhow!("node {}: {e}", i + 1))?;
+        let rated_mnm = (j.drive.torque_limit * 1000.0).round();
+        if !(rated_mnm >= 1.0 && rated_mnm <= u32::MAX as f64) {
+            bail!(
+                "joint {i} ({}): torque_limit {} Nm cannot be a rated torque",
+                j.name,
+                j.drive.torque_limit
+            );
+        }
+        let mut cfg = DriveConfig::new(node, rated_mnm as u32);
+        cfg.fd = args.fd.then_some(true);
+        cfg.sync_loss_cycles = args.sync_loss_cycles;
+        let drive = VirtualDrive::new(cfg).with_context(|| format!("joint {i} ({})", j.name))?;
+        let cpr = j.drive.encoder_counts_per_rev.unwrap_or(1 << 20) as f64;
+        joints.push(Joint {
+            drive,
+            bus: i / per_bus,
+            counts_per_rad: cpr / TAU,
+            rated_nm: rated_mnm / 1000.0,
+        });
+    }
+    for inj in &injections {
+        if inj.node as usize > n {
+            bail!("--inject: node {} does not exist ({n} joints)", inj.node);
+        }
+    }
+    if let Some(p) = args.rt_priority {
+        clock::set_realtime(p).with_context(|| format!("SCHED_FIFO priority {p}"))?;
+    }
+    let steps = args
+        .duration_s
+        .map(|s| (s * 1e3).round().max(0.0) as u64)
+        .unwrap_or(u64::MAX);
+    let mut trace: Vec<TraceRow> = Vec::new();
+    if args.trace.is_some() {
+        let cap = (steps.min(120_000) as usize + 1000) * n;
+        trace.reserve_exact(cap);
+    }
+    let refs: Vec<&CanLinux> = buses.iter().collect();
+    let mut poller = Poller::new(&refs);
+    eprintln!(
+        "virtual-drives: {n} joints on {} ({} per bus){}",
+        ifaces.join(","),
+        per_bus,
+        if args.fd { ", CAN FD" } else { "" }
+    );
+
+    let t0 = clock::now();
+    for j in &mut joints {
+        feed(j, &plant);
+        j.drive.power_on(t0);
+    }
+    let mut stats = LoopStats::default();
+    let mut syncs = vec![0u64; buses.len()];
+    let mut tau = vec![0.0; n];
+    let mut next_step = t0.add_micros(1000);
+    let mut last_sync: Option<Instant> = None;
+    for _ in 0..steps {
+        // Serve the buses until the next physics step is due.
+        loop {
+            flush(&mut joints, &mut buses, &mut stats);
+            let now = clock::now();
+            if now >= next_step {
+                break;
+            }
+            let mut deadline = next_step;
+            for j in &joints {
+                if let Some(t) = j.drive.poll_timeout() {
+                    deadline = deadline.min(t);
+                }
+            }
+            let mask = poller.wait(deadline.micros_since(now))?;
+            let now = clock::now();
+            for (b, bus) in buses.iter_mut().enumerate() {
+                if mask & (1 << b) == 0 {
+                    continue;
+                }
+                while let Some(f) = bus.try_recv().unwrap_or(None) {
+                    let is_sync = f.is_data() && f.id() == SYNC_ID;
+                    if is_sync {
+                        syncs[b] += 1;
+                        last_sync = Some(now);
+                        apply_injections(&mut injections, &mut joints, now, t0, &syncs);
+                    }
+                    for (i, j) in joints.iter_mut().enumerate() {
+                        if j.bus != b {
+                            continue;
+                        }
+                        j.drive.handle_frame(now, &f);
+                        if is_sync && trace.len() < trace.capacity() && args.trace.is_some() {
+                            trace.push(row(i, j, syncs[b], now.micros_since(t0)));
+                        }
+                    }
+                }
+            }
+            for j in &mut joints {
+                if j.drive.poll_timeout().is_some_and(|t| t <= now) {
+                    j.drive.handle_timeout(now);
+                }
+                while j.drive.poll_event().is_some() {
+                    stats.events += 1;
+                }
+            }
+        }
+        let now = clock::now();
+        if let (Some(ms), Some(t)) = (args.exit_after_sync_silence_ms, last_sync)
+            && now.micros_since(t) >= ms * 1000
+        {
+            break;
+        }
+        let late = now.micros_since(next_step);
+        stats.max_late_us = stats.max_late_us.max(late);
+        if late > 1000 {
+            stats.late_steps += 1;
+        }
+        apply_injections(&mut injections, &mut joints, now, t0, &syncs);
+        for (t, j) in tau.iter_mut().zip(&joints) {
+            *t = j.drive.applied_torque_nm();
+        }
+        plant.step(&tau, 1e-3)?;
+        for j in &mut joints {
+            feed(j, &plant);
+        }
+        next_step = next_step.add_micros(1000);
+        // A stall longer than a few cycles: restart the grid rather than rush to catch up.
+        if now.micros_since(next_step) > 5000 {
+            next_step = now.add_micros(1000);
+        }
+    }
+    flush(&mut joints, &mut buses, &mut stats);
+    let mut msg = format!(
+        "virtual-drives: done after {:.3} s of plant time; syncs {:?}; steps late >1 ms {}, \
+         max lateness {} us; drive events {}; tx dropped {}",
+        plant.time(),
+        syncs,
+        stats.late_steps,
+        stats.max_late_us,
+        stats.events,
+        stats.tx_dropped
+    );
+    for (b, bus) in buses.iter().enumerate() {
+        msg.push_str(&format!("; {} {:?}", ifaces[b], bus.stats()));
+    }
+    eprintln!("{msg}");
+    if let Some(path) = &args.trace {
+        write_trace(path, &trace).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+#[derive(Default)]
+struct LoopStats {
+    late_steps: u64,
+    max_late_us: u64,
+    events: u64,
+    tx_dropped: u64,
+}
+
+fn row(i: usize, j: &Joint, sync: u64, t_us: u64) -> TraceRow {
+    let od = j.drive.od();
+    let target = od
+        .slot(canopen::cia402::obj::TARGET_TORQUE, 0)
+        .map_or(0, |s| od.get(s)) as i16;
+    let position = od
+        .slot(canopen::cia402::obj::POSITION_ACTUAL, 0)
+        .map_or(0, |s| od.get(s)) as i32;
+    TraceRow {
+        node: i as u8 + 1,
+        sync,
+        t_us,
+        target,
+        applied: j.drive.applied_torque_permille(),
+        tau_nm: j.drive.applied_torque_nm(),
+        position,
+        statusword: j.drive.statusword(),
+    }
+}
+
+/// Plant outputs into the drive's feedback, sampled at its next SYNC.
+fn feed(j: &mut Joint, plant: &Plant) {
+    let i = j.drive.node_id().get() as usize - 1;
+    let out = plant.outputs();
+    let counts = (out.q_motor[i] * j.counts_per_rad).round();
+    // Encoders wrap like a 32-bit counter.
+    let position_counts = (counts as i64) as i32;
+    let velocity = (out.qd_motor[i] * j.counts_per_rad).round();
+    let velocity_counts_per_s = velocity.clamp(i32::MIN as f64, i32::MAX as f64) as i32;
+    let tq = (out.tau_measured[i] / j.rated_nm * 1000.0).round();
+    j.drive.set_feedback(PlantFeedback {
+        position_counts,
+        velocity_counts_per_s,
+        torque_actual_permille: Some(tq.clamp(i16::MIN as f64, i16::MAX as f64) as i16),
+    });
+}
+
+fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
+    for j in joints.iter_mut() {
+        while let Some(f) = j.drive.poll_transmit() {
+            if buses[j.bus].send(&f).is_err() {
+                stats.tx_dropped += 1;
+            }
+        }
+    }
+}
+
+fn apply_injections(
+    injections: &mut [Injection],
+    joints: &mut [Joint],
+    now: Instant,
+    t0: Instant,
+    syncs: &[u64],
+) {
+    for inj in injections.iter_mut().filter(|i| !i.done) {
+        let j = &mut joints[inj.node as usize - 1];
+        let due = match inj.when {
+            When::Sync(s) => syncs[j.bus] >= s,
+            When::Ms(t) => now.micros_since(t0) >= t * 1000,
+        };
+        if !due {
+            continue;
+        }
+        inj.done = true;
+        let d = &mut j.drive;
+        match inj.action {
+            Action::DropTx(k) => d.inject_drop_tx(k),
+            Action::DropRx(k) => d.inject_drop_rx(k),
+            Action::DelayTx(us) => d.inject_delay_tx(us),
+            Action::Silent(s) => d.set_silent(s),
+            Action::Fault(code) => d.raise_fault(now, code),
+            Action::Corrupt(k, how) => d.inject_corrupt_tx(k, how),
+        }
+    }
+}
+
+fn write_trace(path: &std::path::Path, rows: &[TraceRow]) -> std::io::Result<()> {
+    let mut w = BufWriter::new(File::create(path)?);
+    writeln!(
+        w,
+        "# node sync t_us target_permille applied_permille tau_nm position_counts statusword"
+    )?;
+    for r in rows {
+        writeln!(
+            w,
+            "{} {} {} {} {} {:.6} {} {}",
+            r.node, r.sync, r.t_us, r.target, r.applied, r.tau_nm, r.position, r.statusword
+        )?;
+    }
+    w.flush()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn injection_specs() {
+        let i = parse_injection("sync:300:2:fault=0x2310").unwrap();
+        assert_eq!(i.when, When::Sync(300));
+        assert_eq!((i.node, i.action), (2, Action::Fault(0x2310)));
+        let i = parse_injection("ms:1500:6:truncate=1").unwrap();
+        assert_eq!(i.when, When::Ms(1500));
+        assert_eq!(i.action, Action::Corrupt(1, Corruption::Truncate));
+        assert_eq!(
+            parse_injection("sync:1:1:silent").unwrap().action,
+            Action::Silent(true)
+        );
+        for bad in [
+            "sync:1:1",
+            "at:1:1:silent",
+            "sync:x:1:silent",
+            "sync:1:0:silent",
+            "sync:1:1:explode",
+            "sync:1:1:fault=0x12345",
+            "sync:1:1:drop-tx=",
+        ] {
+            let e = parse_injection(bad).unwrap_err().to_string();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+    }
+}

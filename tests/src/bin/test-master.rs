@@ -1,0 +1,829 @@
+//! Guest-side CiA 402 test master for the issue-5 vcan tests (`tests/tests/vcan_drives.rs`).
+//!
+//! Starts `virtual-drives` as a child process, drives it with one `canopen::DriveMaster` per
+//! bus over `can-linux` at 1 kHz (absolute deadlines, SYNC every 1 ms), and prints what it saw
+//! as `key=value` lines; the host test asserts on them. It fails (exit 1) only when it cannot
+//! run a program to its end (socket, child process, a wait that timed out), never on a
+//! protocol finding, so the test shows every measured number.
+//!
+//! Programs: `functional` (SDO, arming, torque scaling/sign/clamp, position feedback against
+//! the drives' trace, quick stop), `faults` (drive fault and EMCY, fault reset, corrupted,
+//! dropped and delayed frames, SYNC loss, heartbeat loss) and `timing` (a long run counting
+//! cycles in which every drive answered its SYNC within the cycle).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+
+use can_linux::{CanLinux, Poller, clock};
+use canopen::bus::CanBus;
+use canopen::cia301::{Address, CobKind, Expedited, NodeId, SYNC_ID, SdoResponse, classify};
+use canopen::cia402::State;
+use canopen::master::{DriveMaster, DriveSetup, MasterConfig, MasterEvent};
+use canopen::sdo::{SdoClient, SdoOutcome};
+use canopen::{Frame, Instant};
+use clap::{Parser, ValueEnum};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Program {
+    Functional,
+    Faults,
+    Timing,
+}
+
+#[derive(Parser, Debug)]
+#[command(about = "CiA 402 test master for virtual-drives over vcan")]
+struct Args {
+    #[arg(value_enum)]
+    program: Program,
+    /// The virtual-drives binary.
+    #[arg(long)]
+    drives_bin: PathBuf,
+    /// Scenario for virtual-drives.
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Number of joints of the scenario (nodes 1..=n).
+    #[arg(long)]
+    joints: usize,
+    /// Interfaces, comma separated, as virtual-drives splits the joints.
+    #[arg(long, value_delimiter = ',', default_value = "vcan0")]
+    ifaces: Vec<String>,
+    /// Seconds of cyclic operation in the timing program.
+    #[arg(long, default_value_t = 10.0)]
+    seconds: f64,
+    /// Directory for the drives' trace.
+    #[arg(long, default_value = "/tmp")]
+    work_dir: PathBuf,
+    /// SCHED_FIFO priority of this process (the drives get one less).
+    #[arg(long)]
+    rt_priority: Option<i32>,
+}
+
+type Res<T> = Result<T, String>;
+
+/// One received feedback, matched to the number of the SYNC it answers.
+#[derive(Clone, Copy, Debug)]
+struct Fb {
+    node: u8,
+    sync: u64,
+    position: i32,
+}
+
+struct Bus {
+    can: CanLinux,
+    master: DriveMaster,
+    /// A second SDO client per drive, for requests the master does not make.
+    sdo: Vec<SdoClient>,
+    nodes: Vec<u8>,
+    syncs_sent: u64,
+    /// The `now` given to the master's last `cycle` (its feedback carries it as `sync_at`).
+    cycle_at: Option<Instant>,
+    /// For the last SYNC: which drives answered (bit per drive index).
+    answered: u64,
+}
+
+struct Rig {
+    buses: Vec<Bus>,
+    poller: Poller,
+    cycling: bool,
+    next_cycle: Instant,
+    /// Non-feedback events with bus index and time.
+    events: Vec<(Instant, usize, MasterEvent)>,
+    sdo_results: Vec<(u8, SdoOutcome)>,
+    record_feedback: bool,
+    feedback: Vec<Fb>,
+    /// SYNC -> TPDO latencies, µs.
+    latency_us: Vec<u32>,
+    /// Cycles checked for completeness and those in which every drive answered in time.
+    cycles_checked: u64,
+    cycles_complete: u64,
+    /// Wake-up lateness of the cycle, µs (SYNC jitter).
+    cycle_late_us: Vec<u32>,
+    check_cycles: bool,
+}
+
+fn node(n: u8) -> NodeId {
+    NodeId::new(n).unwrap_or_else(|_| unreachable!("nodes are 1..=127"))
+}
+
+impl Rig {
+    fn new(ifaces: &[String], joints: usize) -> Res<Self> {
+        let per_bus = joints.div_ceil(ifaces.len());
+        let mut buses = Vec::new();
+        for (b, iface) in ifaces.iter().enumerate() {
+            let nodes: Vec<u8> = (b * per_bus..((b + 1) * per_bus).min(joints))
+                .map(|i| i as u8 + 1)
+                .collect();
+            let setups = nodes
+                .iter()
+                .map(|&n| DriveSetup {
+                    node: node(n),
+                    // Placeholder until read from 0x6076 (see `read_rated`).
+                    rated_torque_mnm: 1,
+                    max_torque_permille: 1000,
+                    counts_per_rev: 1 << 20,
+                })
+                .collect();
+            let master = DriveMaster::new(MasterConfig::new(setups)).map_err(|e| e.to_string())?;
+            buses.push(Bus {
+                can: CanLinux::open(iface, false).map_err(|e| e.to_string())?,
+                master,
+                sdo: nodes
+                    .iter()
+                    .map(|&n| SdoClient::new(node(n), 50_000))
+                    .collect(),
+                nodes,
+                syncs_sent: 0,
+                cycle_at: None,
+                answered: 0,
+            });
+        }
+        let refs: Vec<&CanLinux> = buses.iter().map(|b| &b.can).collect();
+        let poller = Poller::new(&refs);
+        Ok(Rig {
+            buses,
+            poller,
+            cycling: false,
+            next_cycle: clock::now(),
+            events: Vec::with_capacity(10_000),
+            sdo_results: Vec::new(),
+            record_feedback: false,
+            feedback: Vec::with_capacity(200_000),
+            latency_us: Vec::with_capacity(200_000),
+            cycles_checked: 0,
+            cycles_complete: 0,
+            cycle_late_us: Vec::with_capacity(200_000),
+            check_cycles: false,
+        })
+    }
+
+    /// Rebuilds each bus's master with the given rated torques (mNm) per node.
+    fn set_rated(&mut self, rated: &BTreeMap<u8, u32>, max_permille: u16) -> Res<()> {
+        for bus in &mut self.buses {
+            let setups = bus
+                .nodes
+                .iter()
+                .map(|&n| DriveSetup {
+                    node: node(n),
+                    rated_torque_mnm: rated.get(&n).copied().unwrap_or(1),
+                    max_torque_permille: max_permille,
+                    counts_per_rev: 1 << 20,
+                })
+                .collect();
+            bus.master = DriveMaster::new(MasterConfig::new(setups)).map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+
+    fn bus_of(&self, n: u8) -> (usize, usize) {
+        for (b, bus) in self.buses.iter().enumerate() {
+            if let Some(i) = bus.nodes.iter().position(|&x| x == n) {
+                return (b, i);
+            }
+        }
+        (0, 0)
+    }
+
+    fn flush(&mut self) -> Res<()> {
+        for bus in &mut self.buses {
+            while let Some(f) = bus.master.poll_transmit() {
+                send(&mut bus.can, &f)?;
+                if f.id() == SYNC_ID {
+                    bus.syncs_sent += 1;
+                    bus.answered = 0;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until`.
+    fn run_until_time(&mut self, until: Instant) -> Res<()> {
+        loop {
+            let now = clock::now();
+            if self.cycling && now >= self.next_cycle {
+                self.cycle(now)?;
+            }
+            for b in 0..self.buses.len() {
+                let bus = &mut self.buses[b];
+                if bus.master.poll_timeout().is_some_and(|t| t <= now) {
+                    bus.master.handle_timeout(now);
+                }
+                for c in &mut bus.sdo {
+                    if c.deadline().is_some_and(|t| t <= now)
+                        && let Some((_, out)) = c.handle_timeout(now)
+                    {
+                        self.sdo_results.push((0, out));
+                    }
+                }
+                self.drain_events(b, now);
+            }
+            self.flush()?;
+            let now = clock::now();
+            if now >= until {
+                return Ok(());
+            }
+            let mut wake = until;
+            if self.cycling {
+                wake = wake.min(self.next_cycle);
+            }
+            for bus in &self.buses {
+                if let Some(t) = bus.master.poll_timeout() {
+                    wake = wake.min(t);
+                }
+            }
+            self.poller
+                .wait(wake.micros_since(now))
+                .map_err(|e| format!("ppoll: {e}"))?;
+            let now = clock::now();
+            for b in 0..self.buses.len() {
+                loop {
+                    let f = match self.buses[b].can.try_recv() {
+                        Ok(Some(f)) => f,
+                        Ok(None) => break,
+                        Err(e) => return Err(format!("recv on bus {b}: {e}")),
+                    };
+                    self.on_frame(b, now, &f);
+                }
+                self.drain_events(b, now);
+            }
+        }
+    }
+
+    fn cycle(&mut self, now: Instant) -> Res<()> {
+        let late = now.micros_since(self.next_cycle);
+        if self.check_cycles {
+            self.cycle_late_us.push(late.min(u32::MAX as u64) as u32);
+            let all = self.buses.iter().all(|b| {
+                let want = (1u64 << b.nodes.len()) - 1;
+                b.answered & want == want
+            });
+            self.cycles_checked += 1;
+            if all {
+                self.cycles_complete += 1;
+            }
+        }
+        for bus in &mut self.buses {
+            bus.master.cycle(now);
+            bus.cycle_at = Some(now);
+        }
+        self.flush()?;
+        self.next_cycle = self.next_cycle.add_micros(1000);
+        if now.micros_since(self.next_cycle) > 5000 {
+            self.next_cycle = now.add_micros(1000);
+        }
+        Ok(())
+    }
+
+    fn on_frame(&mut self, b: usize, now: Instant, f: &Frame) {
+        let bus = &mut self.buses[b];
+        bus.master.handle_frame(now, f);
+        if f.is_data()
+            && let CobKind::SdoTx(n) = classify(f.id())
+            && let Some(i) = bus.nodes.iter().position(|&x| x == n)
+            && let Ok((_, r)) = SdoResponse::decode(f)
+            && let Some(out) = bus.sdo[i].handle_response(&r)
+        {
+            self.sdo_results.push((n, out));
+        }
+    }
+
+    fn drain_events(&mut self, b: usize, now: Instant) {
+        while let Some(e) = self.buses[b].master.poll_event() {
+            let bus = &mut self.buses[b];
+            if let MasterEvent::Feedback(fb) = e {
+                if Some(fb.sync_at) == bus.cycle_at {
+                    bus.answered |= 1 << fb.drive;
+                    let lat = fb.at.micros_since(fb.sync_at);
+                    if self.check_cycles && self.latency_us.len() < self.latency_us.capacity() {
+                        self.latency_us.push(lat as u32);
+                    }
+                    if self.record_feedback && self.feedback.len() < self.feedback.capacity() {
+                        self.feedback.push(Fb {
+                            node: fb.node.get(),
+                            sync: bus.syncs_sent,
+                            position: fb.position_counts,
+                        });
+                    }
+                }
+            } else {
+                self.events.push((now, b, e));
+            }
+        }
+    }
+
+    fn run_ms(&mut self, ms: u64) -> Res<()> {
+        self.run_until_time(clock::now().add_micros(ms * 1000))
+    }
+
+    /// Runs until `cond` holds, checking every 1 ms; an error after `timeout_ms`.
+    fn run_until(&mut self, what: &str, timeout_ms: u64, cond: impl Fn(&Rig) -> bool) -> Res<u64> {
+        let t0 = clock::now();
+        let end = t0.add_micros(timeout_ms * 1000);
+        while !cond(self) {
+            let now = clock::now();
+            if now >= end {
+                return Err(format!(
+                    "timed out after {timeout_ms} ms waiting for {what}"
+                ));
+            }
+            self.run_until_time(now.add_micros(1000).min(end))?;
+        }
+        Ok(clock::now().micros_since(t0))
+    }
+
+    fn start_cycling(&mut self) {
+        self.cycling = true;
+        self.next_cycle = clock::now();
+    }
+
+    /// An expedited SDO by the test's own client; waits for the outcome.
+    fn sdo(&mut self, n: u8, addr: Address, write: Option<(u32, u8)>) -> Res<SdoOutcome> {
+        let (b, i) = self.bus_of(n);
+        let now = clock::now();
+        let f = match write {
+            Some((v, len)) => self.buses[b].sdo[i].write(now, addr, Expedited::from_value(v, len)),
+            None => self.buses[b].sdo[i].read(now, addr),
+        }
+        .map_err(|e| e.to_string())?;
+        send(&mut self.buses[b].can, &f)?;
+        self.sdo_results.clear();
+        self.run_until("an SDO answer", 500, |r| !r.sdo_results.is_empty())?;
+        Ok(self.sdo_results[0].1)
+    }
+
+    fn all(&self, f: impl Fn(&DriveMaster) -> bool) -> bool {
+        self.buses.iter().all(|b| f(&b.master))
+    }
+}
+
+fn send(can: &mut CanLinux, f: &Frame) -> Res<()> {
+    // A full queue on vcan means the reader is stalled: retry briefly, then give up.
+    for _ in 0..100 {
+        match can.send(f) {
+            Ok(()) => return Ok(()),
+            Err(canopen::bus::BusError::WouldBlock) => std::thread::yield_now(),
+            Err(e) => return Err(format!("send {f:?} on {}: {e}", can.iface())),
+        }
+    }
+    Err(format!("send {f:?} on {}: queue stayed full", can.iface()))
+}
+
+fn spawn_drives(args: &Args, extra: &[String], trace: &Path) -> Res<Child> {
+    let mut c = Command::new(&args.drives_bin);
+    c.arg(&args.scenario)
+        .arg("--ifaces")
+        .arg(args.ifaces.join(","))
+        .arg("--trace")
+        .arg(trace)
+        .arg("--exit-after-sync-silence-ms")
+        .arg("400")
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(Stdio::inherit())
+        .stderr(Stdio::inherit());
+    if let Some(p) = args.rt_priority {
+        c.arg("--rt-priority").arg((p - 1).max(1).to_string());
+    }
+    c.spawn()
+        .map_err(|e| format!("starting {}: {e}", args.drives_bin.display()))
+}
+
+fn finish_drives(mut child: Child, trace: &Path) -> Res<Vec<[i64; 8]>> {
+    let st = child
+        .wait()
+        .map_err(|e| format!("waiting for drives: {e}"))?;
+    println!("drives_exit={}", st.code().unwrap_or(-1));
+    let text = std::fs::read_to_string(trace)
+        .map_err(|e| format!("reading trace {}: {e}", trace.display()))?;
+    let mut rows = Vec::new();
+    for line in text.lines().filter(|l| !l.starts_with('#')) {
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|x| x.parse::<f64>().map_err(|_| format!("trace line {line:?}")))
+            .collect::<Res<_>>()?;
+        if v.len() != 8 {
+            return Err(format!("trace line {line:?}: want 8 columns"));
+        }
+        // tau_nm is kept in µNm to stay integral.
+        rows.push([
+            v[0] as i64,
+            v[1] as i64,
+            v[2] as i64,
+            v[3] as i64,
+            v[4] as i64,
+            (v[5] * 1e6).round() as i64,
+            v[6] as i64,
+            v[7] as i64,
+        ]);
+    }
+    Ok(rows)
+}
+
+/// Waits for the boot-up of every drive (they boot on process start), then reads 0x6076.
+fn boot_and_read_rated(rig: &mut Rig, joints: usize) -> Res<BTreeMap<u8, u32>> {
+    // The drives send boot-up when their process starts; give it time to open its sockets.
+    rig.run_ms(300)?;
+    let mut rated = BTreeMap::new();
+    for n in 1..=joints as u8 {
+        let out = rig.sdo(
+            n,
+            Address {
+                index: 0x6076,
+                sub: 0,
+            },
+            None,
+        )?;
+        match out {
+            SdoOutcome::Read { data, .. } => {
+                println!("sdo_read node={n} obj=0x6076 value={}", data.value());
+                rated.insert(n, data.value());
+            }
+            other => return Err(format!("reading 0x6076 of node {n}: {other:?}")),
+        }
+    }
+    Ok(rated)
+}
+
+fn start_and_arm(rig: &mut Rig) -> Res<()> {
+    let t0 = clock::now();
+    for bus in &mut rig.buses {
+        bus.master.start(t0);
+    }
+    rig.start_cycling();
+    let boot_us = rig.run_until("every drive operational", 3000, |r| {
+        r.all(|m| m.all_operational())
+    })?;
+    println!("boot_to_operational_us={boot_us}");
+    for (t, b, e) in &rig.events {
+        if let MasterEvent::ConfigFailed { node, why } = e {
+            println!(
+                "config_failed bus={b} node={} why={why:?} t={}",
+                node.get(),
+                t.as_micros()
+            );
+        }
+    }
+    for bus in &mut rig.buses {
+        bus.master.arm().map_err(|e| format!("arm: {e}"))?;
+    }
+    let arm_us = rig.run_until("Operation Enabled", 1000, |r| r.all(|m| m.all_enabled()))?;
+    println!("arm_to_enabled_us={arm_us}");
+    Ok(())
+}
+
+fn state_name(s: Option<State>) -> String {
+    s.map_or("None".into(), |s| format!("{s:?}"))
+}
+
+fn print_transitions(rig: &Rig, from_event: usize, tag: &str) {
+    let mut seq: BTreeMap<u8, Vec<String>> = BTreeMap::new();
+    for (_, _, e) in &rig.events[from_event..] {
+        if let MasterEvent::StateChanged { node, to, .. } = e {
+            seq.entry(node.get()).or_default().push(state_name(*to));
+        }
+    }
+    for (n, s) in seq {
+        println!("transitions phase={tag} node={n} seq={}", s.join(">"));
+    }
+}
+
+fn functional(args: &Args) -> Res<()> {
+    let trace = args.work_dir.join("functional.trace");
+    let child = spawn_drives(args, &[], &trace)?;
+    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let rated = boot_and_read_rated(&mut rig, args.joints)?;
+    // Invalid SDOs: unknown object, read-only object, unsupported mode, missing sub-index.
+    let a = |index, sub| Address { index, sub };
+    for (what, addr, w) in [
+        ("no_object", a(0x2000, 0), Some((1, 2))),
+        ("read_only", a(0x6041, 0), Some((0x0F, 2))),
+        ("bad_mode", a(0x6060, 0), Some((5, 1))),
+        ("no_subindex", a(0x6064, 7), None),
+        ("above_peak", a(0x6072, 0), Some((40_000, 2))),
+    ] {
+        match rig.sdo(1, addr, w)? {
+            SdoOutcome::Aborted { code, .. } => println!(
+                "sdo_abort case={what} obj=0x{:04X}:{} code=0x{:08X}",
+                addr.index, addr.sub, code.0
+            ),
+            other => println!("sdo_abort case={what} outcome={other:?}"),
+        }
+    }
+    rig.set_rated(&rated, 1000)?;
+    let ev0 = rig.events.len();
+    start_and_arm(&mut rig)?;
+    print_transitions(&rig, ev0, "arm");
+    // The last drive gets a lower 0x6072 by SDO: the drive itself must clamp to it.
+    let last = args.joints as u8;
+    let out = rig.sdo(last, a(0x6072, 0), Some((500, 2)))?;
+    println!("sdo_write node={last} obj=0x6072 value=500 outcome={out:?}");
+    // Commands: alternating sign, growing size; drive 1 above its rating (host clamp), the last
+    // one at 80 % with 0x6072 = 50 % (drive clamp).
+    for (b, bus) in rig.buses.iter_mut().enumerate() {
+        for (i, &n) in bus.nodes.clone().iter().enumerate() {
+            let r = rated[&n] as f64 / 1000.0;
+            let frac = if n == 1 {
+                1.5
+            } else if n == last {
+                0.8
+            } else {
+                0.1 + 0.05 * n as f64
+            };
+            let sign = if n % 2 == 0 { -1.0 } else { 1.0 };
+            let nm = sign * frac * r;
+            let o = bus.master.set_torque(i, nm).map_err(|e| e.to_string())?;
+            println!(
+                "command bus={b} node={n} nm={nm:.4} rated_nm={r} permille={} clamped={}",
+                o.permille, o.clamped
+            );
+        }
+    }
+    rig.record_feedback = true;
+    rig.run_ms(300)?;
+    rig.record_feedback = false;
+    let ev1 = rig.events.len();
+    for bus in &mut rig.buses {
+        bus.master.quick_stop();
+    }
+    rig.run_until("quick stop complete", 1000, |r| {
+        r.buses.iter().all(|b| {
+            (0..b.nodes.len()).all(|i| {
+                !matches!(
+                    b.master.drive_state(i),
+                    Some(State::OperationEnabled | State::QuickStopActive)
+                )
+            })
+        })
+    })?;
+    print_transitions(&rig, ev1, "quick_stop");
+    for bus in &mut rig.buses {
+        bus.master.disarm();
+    }
+    rig.run_ms(50)?;
+    rig.cycling = false;
+    let rows = finish_drives(child, &trace)?;
+    // Join the master's feedback with the drives' trace on (node, SYNC number).
+    let by_key: BTreeMap<(i64, i64), &[i64; 8]> = rows.iter().map(|r| ((r[0], r[1]), r)).collect();
+    let (mut compared, mut mismatched, mut missing) = (0, 0, 0);
+    for fb in &rig.feedback {
+        match by_key.get(&(fb.node as i64, fb.sync as i64)) {
+            Some(r) if r[6] == fb.position as i64 => compared += 1,
+            Some(_) => {
+                compared += 1;
+                mismatched += 1;
+            }
+            None => missing += 1,
+        }
+    }
+    println!("position_check compared={compared} mismatched={mismatched} missing={missing}");
+    // Torque the plant got while each drive was Operation Enabled (statusword & 0x6F == 0x27).
+    for n in 1..=args.joints as i64 {
+        let en: Vec<&[i64; 8]> = rows
+            .iter()
+            .filter(|r| r[0] == n && r[7] & 0x6F == 0x27 && r[3] != 0)
+            .collect();
+        let torque_off_when_disabled = rows
+            .iter()
+            .filter(|r| r[0] == n && r[7] & 0x6F != 0x27 && r[4] != 0)
+            .count();
+        let mut counts: BTreeMap<(i64, i64, i64), usize> = BTreeMap::new();
+        for r in &en {
+            *counts.entry((r[3], r[4], r[5])).or_default() += 1;
+        }
+        let (mode, k) = counts
+            .iter()
+            .max_by_key(|(_, k)| **k)
+            .map(|(m, k)| (*m, *k))
+            .unwrap_or(((0, 0, 0), 0));
+        println!(
+            "plant_torque node={n} rows_enabled={} target_permille={} applied_permille={} \
+             plant_unm={} rows_at_mode={k} applied_while_disabled={torque_off_when_disabled}",
+            en.len(),
+            mode.0,
+            mode.1,
+            mode.2
+        );
+    }
+    Ok(())
+}
+
+fn count_events(rig: &Rig, from: usize, f: impl Fn(&MasterEvent) -> bool) -> usize {
+    rig.events[from..].iter().filter(|(_, _, e)| f(e)).count()
+}
+
+fn print_events(rig: &Rig, from: usize, tag: &str) {
+    for (t, _, e) in &rig.events[from..] {
+        let s = match e {
+            MasterEvent::Emergency(em) => format!(
+                "emcy node={} code=0x{:04X} reg=0x{:02X}",
+                em.node.get(),
+                em.error_code,
+                em.error_register
+            ),
+            MasterEvent::SafetyStop { node, cause } => format!(
+                "safety_stop node={} cause={cause:?}",
+                node.map_or(0, |n| n.get())
+            ),
+            MasterEvent::HeartbeatLost { node } => format!("heartbeat_lost node={}", node.get()),
+            MasterEvent::StateChanged { node, to, .. } => {
+                format!("state node={} to={}", node.get(), state_name(*to))
+            }
+            _ => continue,
+        };
+        println!("event phase={tag} t_us={} {s}", t.as_micros());
+    }
+}
+
+fn syncs(rig: &Rig) -> u64 {
+    rig.buses[0].syncs_sent
+}
+
+fn run_to_sync(rig: &mut Rig, s: u64) -> Res<()> {
+    rig.run_until(&format!("SYNC {s}"), 10_000, |r| syncs(r) >= s)
+        .map(|_| ())
+}
+
+fn faults(args: &Args) -> Res<()> {
+    let trace = args.work_dir.join("faults.trace");
+    // Injection points in SYNCs of bus 0 (the first SYNC after NMT start is 1).
+    let inj: Vec<String> = [
+        "sync:200:1:fault=0x2310",
+        "sync:600:2:truncate=1",
+        "sync:700:1:drop-tx=3",
+        "sync:800:2:delay-tx=1500",
+        "sync:850:2:delay-tx=0",
+        "sync:1500:2:silent",
+    ]
+    .iter()
+    .flat_map(|s| ["--inject".to_string(), s.to_string()])
+    .collect();
+    let child = spawn_drives(args, &inj, &trace)?;
+    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let rated = boot_and_read_rated(&mut rig, args.joints)?;
+    rig.set_rated(&rated, 1000)?;
+    start_and_arm(&mut rig)?;
+    for i in 0..args.joints {
+        rig.buses[0]
+            .master
+            .set_torque(i, 0.0)
+            .map_err(|e| e.to_string())?;
+    }
+    // 1. Drive fault with EMCY at SYNC 200.
+    let e0 = rig.events.len();
+    run_to_sync(&mut rig, 400)?;
+    print_events(&rig, e0, "fault");
+    let m = &rig.buses[0].master;
+    println!(
+        "after_fault armed={} quick_stopped={} state1={} state2={}",
+        m.is_armed(),
+        m.is_quick_stopped(),
+        state_name(m.drive_state(0)),
+        state_name(m.drive_state(1))
+    );
+    // 2. Fault reset (no automatic re-enable), then re-arm.
+    let e1 = rig.events.len();
+    rig.buses[0].master.fault_reset();
+    rig.run_ms(20)?;
+    let m = &rig.buses[0].master;
+    println!(
+        "after_reset armed={} state1={} state2={}",
+        m.is_armed(),
+        state_name(m.drive_state(0)),
+        state_name(m.drive_state(1))
+    );
+    rig.buses[0]
+        .master
+        .arm()
+        .map_err(|e| format!("re-arm: {e}"))?;
+    let us = rig.run_until("re-enabled", 1000, |r| r.all(|m| m.all_enabled()))?;
+    println!("rearm_to_enabled_us={us}");
+    print_events(&rig, e1, "reset");
+    // 3. Corrupted (600), dropped (700..) and delayed (800..850) TPDOs.
+    let before = [rig.buses[0].master.errors(0), rig.buses[0].master.errors(1)];
+    run_to_sync(&mut rig, 1000)?;
+    for (i, b) in before.iter().enumerate() {
+        let (Some(b), Some(a)) = (b, rig.buses[0].master.errors(i)) else {
+            continue;
+        };
+        println!(
+            "frame_errors node={} bad_frames={} missed_feedback={}",
+            i + 1,
+            a.bad_frames - b.bad_frames,
+            a.missed_feedback - b.missed_feedback
+        );
+    }
+    // 4. SYNC loss: no SYNC for 20 ms while enabled.
+    let e2 = rig.events.len();
+    rig.cycling = false;
+    rig.run_ms(20)?;
+    rig.start_cycling();
+    rig.run_ms(30)?;
+    print_events(&rig, e2, "sync_loss");
+    rig.buses[0].master.fault_reset();
+    rig.run_ms(20)?;
+    rig.buses[0]
+        .master
+        .arm()
+        .map_err(|e| format!("re-arm after SYNC loss: {e}"))?;
+    let us = rig.run_until("re-enabled after SYNC loss", 1000, |r| {
+        r.all(|m| m.all_enabled())
+    })?;
+    println!("rearm_after_sync_loss_us={us}");
+    // 5. Node 2 goes silent at SYNC 1500: heartbeat loss.
+    run_to_sync(&mut rig, 1500)?;
+    let e3 = rig.events.len();
+    let t_silent = clock::now();
+    let us = rig.run_until("heartbeat loss", 2000, |r| {
+        count_events(r, e3, |e| matches!(e, MasterEvent::HeartbeatLost { .. })) > 0
+    })?;
+    println!(
+        "heartbeat_loss_detected_us={us} since_silent_us={}",
+        clock::now().micros_since(t_silent)
+    );
+    rig.run_ms(10)?;
+    print_events(&rig, e3, "heartbeat");
+    rig.cycling = false;
+    let rows = finish_drives(child, &trace)?;
+    let applied_in_fault = rows
+        .iter()
+        .filter(|r| matches!(r[7] & 0x4F, 0x0F | 0x08) && r[4] != 0)
+        .count();
+    println!(
+        "applied_while_faulted={applied_in_fault} trace_rows={}",
+        rows.len()
+    );
+    Ok(())
+}
+
+fn percentile(v: &mut [u32], p: f64) -> u32 {
+    if v.is_empty() {
+        return 0;
+    }
+    v.sort_unstable();
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+fn timing(args: &Args) -> Res<()> {
+    let trace = args.work_dir.join("timing.trace");
+    let child = spawn_drives(args, &[], &trace)?;
+    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let rated = boot_and_read_rated(&mut rig, args.joints)?;
+    rig.set_rated(&rated, 1000)?;
+    start_and_arm(&mut rig)?;
+    for bus in &mut rig.buses {
+        for i in 0..bus.nodes.len() {
+            bus.master.set_torque(i, 0.0).map_err(|e| e.to_string())?;
+        }
+    }
+    rig.run_ms(100)?;
+    rig.check_cycles = true;
+    rig.run_ms((args.seconds * 1000.0) as u64)?;
+    rig.check_cycles = false;
+    rig.cycling = false;
+    let _ = finish_drives(child, &trace)?;
+    let on_time = rig.cycles_complete as f64 / rig.cycles_checked.max(1) as f64;
+    let mut lat = rig.latency_us.clone();
+    let mut late = rig.cycle_late_us.clone();
+    let missed: u64 = rig
+        .buses
+        .iter()
+        .flat_map(|b| (0..b.nodes.len()).filter_map(|i| b.master.errors(i)))
+        .map(|e| e.missed_feedback)
+        .sum();
+    println!(
+        "timing cycles={} complete={} on_time={on_time:.5} tpdo_latency_p50_us={} \
+         p99_us={} max_us={} sync_late_p50_us={} p99_us={} max_us={} missed_feedback={missed}",
+        rig.cycles_checked,
+        rig.cycles_complete,
+        percentile(&mut lat, 0.5),
+        percentile(&mut lat, 0.99),
+        percentile(&mut lat, 1.0),
+        percentile(&mut late, 0.5),
+        percentile(&mut late, 0.99),
+        percentile(&mut late, 1.0),
+    );
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    if let Some(p) = args.rt_priority
+        && let Err(e) = clock::set_realtime(p)
+    {
+        eprintln!("test-master: SCHED_FIFO {p}: {e}");
+        return ExitCode::FAILURE;
+    }
+    let r = match args.program {
+        Program::Functional => functional(&args),
+        Program::Faults => faults(&args),
+        Program::Timing => timing(&args),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("test-master: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
