@@ -14,16 +14,20 @@
 //! ```
 //!
 //! Integration: classic RK4 with `substeps` equal substeps per [`Plant::step`]; the motor torque
-//! is held constant over the step (zero-order hold, as a drive does). After `new` nothing
-//! allocates.
+//! is held constant over the step (zero-order hold, as a drive does). With
+//! [`Integrator::FrozenInertia`] the rigid-body terms M^-1 and C qd + G are evaluated once per
+//! step at the mid-step pose instead of at every stage. After `new` nothing allocates.
 
 use std::f64::consts::TAU;
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
-use robot_model::{Coordinates, Data, FrameId, Model, aba, forward_kinematics, kinetic_energy};
+use robot_model::{
+    Coordinates, Data, FrameId, Model, aba, crba, forward_kinematics, kinetic_energy,
+    nonlinear_effects,
+};
 
 use crate::ConfigError;
-use crate::scenario::{InitialState, PlantConfig};
+use crate::scenario::{InitialState, Integrator, PlantConfig};
 
 /// Why a plant could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -79,6 +83,16 @@ pub struct Plant {
     n: usize,
     flexible: bool,
     substeps: u32,
+    integrator: Integrator,
+    // Held rigid-body terms of the frozen-inertia integrator: M^-1 (row-major) and C qd + G.
+    m_inv: Vec<f64>,
+    chol: Vec<f64>,
+    bias: Vec<f64>,
+    // Mean acceleration of the last step and the velocity at the start of this one, which
+    // predict the mid-step state to second order.
+    acc_prev: Vec<f64>,
+    qd_start: Vec<f64>,
+    qd_mid: Vec<f64>,
     // Per-joint parameters.
     gear: Vec<f64>,
     rotor: Vec<f64>,
@@ -86,7 +100,9 @@ pub struct Plant {
     d: Vec<f64>,
     viscous: Vec<f64>,
     coulomb: Vec<f64>,
-    coulomb_velocity: f64,
+    inv_coulomb_velocity: f64,
+    inv_gear: Vec<f64>,
+    inv_rotor: Vec<f64>,
     tau_limit: Vec<f64>,
     counts_per_rad: Vec<Option<f64>>,
     velocity_alpha_per_s: f64,
@@ -169,7 +185,7 @@ impl Plant {
                     )
                     .into());
                 }
-                if let Some(i) = rotor.iter().position(|&j| !(j > 0.0)) {
+                if let Some(i) = rotor.iter().position(|&j| j.is_nan() || j <= 0.0) {
                     return Err(ConfigError::new(
                         "plant.flex",
                         format!(
@@ -202,6 +218,13 @@ impl Plant {
             n,
             flexible,
             substeps: cfg.substeps.max(1),
+            integrator: cfg.integrator,
+            m_inv: vec![0.0; n * n],
+            chol: vec![0.0; n * n],
+            bias: vec![0.0; n],
+            acc_prev: vec![0.0; n],
+            qd_start: vec![0.0; n],
+            qd_mid: vec![0.0; n],
             viscous: joints
                 .iter()
                 .enumerate()
@@ -216,7 +239,13 @@ impl Plant {
                     (j.drive.coulomb_friction + cfg.coulomb_friction.get(i).unwrap_or(&0.0)) * fric
                 })
                 .collect(),
-            coulomb_velocity: cfg.coulomb_velocity,
+            // Scenario validation keeps coulomb_velocity > 0.
+            inv_coulomb_velocity: 1.0 / cfg.coulomb_velocity.max(1e-12),
+            inv_gear: gear.iter().map(|g| 1.0 / g).collect(),
+            inv_rotor: rotor
+                .iter()
+                .map(|&j| if j > 0.0 { 1.0 / j } else { 0.0 })
+                .collect(),
             tau_limit: joints.iter().map(|j| j.drive.torque_limit).collect(),
             counts_per_rad: joints
                 .iter()
@@ -328,6 +357,7 @@ impl Plant {
     /// saturated at the drive limits and non-finite entries count as zero (the command gate
     /// upstream rejects them; this keeps the physics finite regardless). A wrong length or a
     /// non-positive `dt` leaves the state unchanged and returns an error.
+    #[allow(clippy::needless_range_loop)] // several per-joint arrays indexed together
     pub fn step(&mut self, tau_cmd: &[f64], dt: f64) -> Result<(), ConfigError> {
         if tau_cmd.len() != self.n {
             return Err(ConfigError::new(
@@ -350,14 +380,51 @@ impl Plant {
             self.tau_m[i] = c.clamp(-lim, lim);
             self.out.tau_measured[i] = self.tau_m[i];
         }
+        if self.integrator == Integrator::FrozenInertia {
+            self.freeze(dt);
+        }
         let h = dt / f64::from(self.substeps);
         for _ in 0..self.substeps {
             self.rk4(h);
+        }
+        if self.integrator == Integrator::FrozenInertia {
+            let n = self.n;
+            for i in 0..n {
+                self.acc_prev[i] = (self.x[n + i] - self.qd_start[i]) / dt;
+            }
         }
         self.time += dt;
         self.refresh_link_q();
         self.sense(dt);
         Ok(())
+    }
+
+    /// Evaluates and holds M^-1 and C qd + G at the mid-step state, predicted with the last
+    /// step's mean acceleration (so the held terms are second-order accurate over the step).
+    fn freeze(&mut self, dt: f64) {
+        let n = self.n;
+        let coords = if self.flexible {
+            Coordinates::Link
+        } else {
+            Coordinates::Motor
+        };
+        for i in 0..n {
+            let (q, qd, a) = (self.x[i], self.x[n + i], self.acc_prev[i]);
+            self.qd_start[i] = qd;
+            self.tau_buf[i] = q + 0.5 * dt * qd + 0.125 * dt * dt * a;
+            self.qd_mid[i] = qd + 0.5 * dt * a;
+        }
+        let (q_mid, qd) = (&self.tau_buf, &self.qd_mid);
+        if let Ok(h) = nonlinear_effects(&self.model, &mut self.data, q_mid, qd, coords) {
+            self.bias.copy_from_slice(h.as_slice());
+        }
+        if let Ok(m) = crba(&self.model, &mut self.data, q_mid, coords) {
+            // nalgebra is column-major; M is symmetric so either order reads the same.
+            if !invert_spd(m.as_slice(), n, &mut self.chol, &mut self.m_inv) {
+                // Not positive definite (cannot happen for a valid model): fall back to exact.
+                self.integrator = Integrator::Exact;
+            }
+        }
     }
 
     fn rk4(&mut self, h: f64) {
@@ -371,38 +438,39 @@ impl Plant {
         let mut k3 = std::mem::take(&mut self.k3);
         let mut k4 = std::mem::take(&mut self.k4);
         let mut xs = std::mem::take(&mut self.xs);
-        xs[..m].copy_from_slice(&self.x[..m]);
-        self.deriv(&xs, &mut k1);
-        for i in 0..m {
-            xs[i] = self.x[i] + 0.5 * h * k1[i];
-        }
-        self.deriv(&xs, &mut k2);
-        for i in 0..m {
-            xs[i] = self.x[i] + 0.5 * h * k2[i];
-        }
-        self.deriv(&xs, &mut k3);
-        for i in 0..m {
-            xs[i] = self.x[i] + h * k3[i];
-        }
-        self.deriv(&xs, &mut k4);
-        for i in 0..m {
-            self.x[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+        let (x, xs_m) = (&self.x[..m], &mut xs[..m]);
+        xs_m.copy_from_slice(x);
+        self.deriv(&xs[..m], &mut k1[..m]);
+        axpy(&mut xs[..m], &self.x[..m], 0.5 * h, &k1[..m]);
+        self.deriv(&xs[..m], &mut k2[..m]);
+        axpy(&mut xs[..m], &self.x[..m], 0.5 * h, &k2[..m]);
+        self.deriv(&xs[..m], &mut k3[..m]);
+        axpy(&mut xs[..m], &self.x[..m], h, &k3[..m]);
+        self.deriv(&xs[..m], &mut k4[..m]);
+        let w = h / 6.0;
+        for ((((x, a), b), c), d) in self.x[..m]
+            .iter_mut()
+            .zip(&k1[..m])
+            .zip(&k2[..m])
+            .zip(&k3[..m])
+            .zip(&k4[..m])
+        {
+            *x += w * (a + 2.0 * (b + c) + d);
         }
         (self.k1, self.k2, self.k3, self.k4, self.xs) = (k1, k2, k3, k4, xs);
     }
 
-    /// Smooth friction at the motor: viscous plus tanh-regularised Coulomb, so the integrator
+    /// Smooth friction at the motor: viscous plus regularised Coulomb `Fc s / sqrt(1 + s^2)`
+    /// with `s = v / coulomb_velocity` (like tanh, but a third of the cost), so the integrator
     /// sees no discontinuity at zero speed and `F(v) v >= 0` (friction never adds energy).
+    #[inline]
     fn friction(&self, i: usize, v_motor: f64) -> f64 {
-        let c = if self.coulomb_velocity > 0.0 {
-            (v_motor / self.coulomb_velocity).tanh()
-        } else {
-            v_motor.signum()
-        };
-        self.viscous[i] * v_motor + self.coulomb[i] * c
+        let s = v_motor * self.inv_coulomb_velocity;
+        self.viscous[i] * v_motor + self.coulomb[i] * s / (1.0 + s * s).sqrt()
     }
 
     /// State derivative at `x` with the held motor torque.
+    #[allow(clippy::needless_range_loop)] // several per-joint arrays indexed together
     fn deriv(&mut self, x: &[f64], dx: &mut [f64]) {
         let n = self.n;
         if self.flexible {
@@ -410,14 +478,18 @@ impl Plant {
             let (qd, rest) = rest.split_at(n);
             let (th, thd) = rest.split_at(n);
             for i in 0..n {
-                let g = self.gear[i];
-                let tau_s = self.k[i] * (th[i] / g - q[i]) + self.d[i] * (thd[i] / g - qd[i]);
+                let ig = self.inv_gear[i];
+                let tau_s = self.k[i] * (th[i] * ig - q[i]) + self.d[i] * (thd[i] * ig - qd[i]);
                 self.tau_buf[i] = tau_s;
                 dx[2 * n + i] = thd[i];
                 dx[3 * n + i] =
-                    (self.tau_m[i] - self.friction(i, thd[i]) - tau_s / g) / self.rotor[i];
+                    (self.tau_m[i] - self.friction(i, thd[i]) - tau_s * ig) * self.inv_rotor[i];
             }
             dx[..n].copy_from_slice(qd);
+            if self.integrator == Integrator::FrozenInertia {
+                self.frozen_qdd(&mut dx[n..2 * n]);
+                return;
+            }
             // Lengths are fixed at construction, so aba cannot fail here.
             if let Ok(qdd) = aba(
                 &self.model,
@@ -435,6 +507,10 @@ impl Plant {
                 self.tau_buf[i] = self.tau_m[i] - self.friction(i, qd[i]);
             }
             dx[..n].copy_from_slice(qd);
+            if self.integrator == Integrator::FrozenInertia {
+                self.frozen_qdd(&mut dx[n..2 * n]);
+                return;
+            }
             if let Ok(qdd) = aba(
                 &self.model,
                 &mut self.data,
@@ -445,6 +521,19 @@ impl Plant {
             ) {
                 dx[n..2 * n].copy_from_slice(qdd.as_slice());
             }
+        }
+    }
+
+    /// qdd = M^-1 (tau_buf - bias) with the held terms.
+    fn frozen_qdd(&self, qdd: &mut [f64]) {
+        let n = self.n;
+        for (r, out) in qdd.iter_mut().enumerate() {
+            let row = &self.m_inv[r * n..(r + 1) * n];
+            *out = row
+                .iter()
+                .zip(self.tau_buf.iter().zip(&self.bias))
+                .map(|(m, (t, b))| m * (t - b))
+                .sum();
         }
     }
 
@@ -518,6 +607,55 @@ impl Plant {
     }
 }
 
+/// `out = x + a * k`.
+#[inline]
+fn axpy(out: &mut [f64], x: &[f64], a: f64, k: &[f64]) {
+    for ((o, x), k) in out.iter_mut().zip(x).zip(k) {
+        *o = x + a * k;
+    }
+}
+
+/// Inverse of the symmetric positive definite `m` (n x n) by Cholesky, into `inv` (row-major);
+/// `l` is scratch. Returns false if `m` is not positive definite. No allocation.
+fn invert_spd(m: &[f64], n: usize, l: &mut [f64], inv: &mut [f64]) -> bool {
+    for j in 0..n {
+        let mut s = m[j * n + j];
+        for k in 0..j {
+            s -= l[j * n + k] * l[j * n + k];
+        }
+        if s.is_nan() || s <= 0.0 {
+            return false;
+        }
+        let d = s.sqrt();
+        l[j * n + j] = d;
+        for i in j + 1..n {
+            let mut s = m[i * n + j];
+            for k in 0..j {
+                s -= l[i * n + k] * l[j * n + k];
+            }
+            l[i * n + j] = s / d;
+        }
+    }
+    for c in 0..n {
+        // Solve L y = e_c (y stored in column c of inv), then L^T x = y.
+        for i in 0..n {
+            let mut s = if i == c { 1.0 } else { 0.0 };
+            for k in 0..i {
+                s -= l[i * n + k] * inv[k * n + c];
+            }
+            inv[i * n + c] = s / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            let mut s = inv[i * n + c];
+            for k in i + 1..n {
+                s -= l[k * n + i] * inv[k * n + c];
+            }
+            inv[i * n + c] = s / l[i * n + i];
+        }
+    }
+    true
+}
+
 /// Converts robot-model's rotation-matrix placement to an nalgebra isometry.
 pub fn se3_to_isometry(p: &robot_model::Se3) -> Isometry3<f64> {
     let rot: Matrix3<f64> = p.rot;
@@ -525,4 +663,25 @@ pub fn se3_to_isometry(p: &robot_model::Se3) -> Isometry3<f64> {
         Translation3::from(p.trans),
         UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rot)),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn invert_spd_inverts_and_refuses_indefinite() {
+        let m = [4.0, 1.0, 0.5, 1.0, 3.0, 0.2, 0.5, 0.2, 2.0];
+        let (mut l, mut inv) = ([0.0; 9], [0.0; 9]);
+        assert!(invert_spd(&m, 3, &mut l, &mut inv));
+        for r in 0..3 {
+            for c in 0..3 {
+                let p: f64 = (0..3).map(|k| m[r * 3 + k] * inv[k * 3 + c]).sum();
+                let e = if r == c { 1.0 } else { 0.0 };
+                assert!((p - e).abs() < 1e-14, "({r},{c}) = {p}");
+            }
+        }
+        let bad = [1.0, 2.0, 2.0, 1.0];
+        assert!(!invert_spd(&bad, 2, &mut l[..4], &mut inv[..4]));
+    }
 }

@@ -53,6 +53,9 @@ pub struct PlantConfig {
     /// Integrator substeps inside each step (10 gives 10 kHz at a 1 ms step).
     #[serde(default = "default_substeps")]
     pub substeps: u32,
+    /// How the link dynamics are evaluated in the substeps.
+    #[serde(default)]
+    pub integrator: Integrator,
     /// Joint flexibility of indirect drives; absent for direct drives (rigid joints).
     #[serde(default)]
     pub flex: Option<FlexConfig>,
@@ -92,10 +95,25 @@ fn default_timeout() -> f64 {
     5.0
 }
 
+/// Evaluation of the rigid-body dynamics inside the RK4 substeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Integrator {
+    /// Full articulated-body algorithm at every RK4 stage (4 per substep): exact, slowest.
+    #[default]
+    Exact,
+    /// M(q)^-1 and C(q, qd) qd + G(q) evaluated once per step at the predicted mid-step pose
+    /// and held over the substeps, which still resolve the fast spring, rotor and friction
+    /// dynamics exactly. Link poses move ~1e-3 rad per 1 ms, so the held terms change by
+    /// ~1e-3 relative; about 15x faster for the 6-DOF arm.
+    FrozenInertia,
+}
+
 impl Default for PlantConfig {
     fn default() -> Self {
         Self {
             substeps: default_substeps(),
+            integrator: Integrator::default(),
             flex: None,
             errors: PlantErrors::default(),
             viscous_friction: Vec::new(),

@@ -89,12 +89,14 @@ pub struct Counters {
     pub camera_dropped: u64,
 }
 
+#[derive(Clone)]
 enum TargetSim {
     Swinging(SwingingTarget),
     Beacon(Beacon),
 }
 
 /// The cell.
+#[derive(Clone)]
 pub struct Simulation {
     plant: Plant,
     gate: CommandGate,

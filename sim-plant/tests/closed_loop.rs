@@ -86,13 +86,12 @@ fn lockstep_run(steps: usize) -> (Vec<Vec<u8>>, JointStatus, usize) {
 fn pd_over_lcm_reaches_setpoint_and_lockstep_repeats_bit_for_bit() {
     let (log_a, last, frames) = lockstep_run(1500);
     // 1.5 s: settled on the setpoint in motor radians despite the plant's friction.
-    for i in 0..2 {
-        let e = (last.q_motor[i] - Q_SET[i]).abs();
+    for (i, q_set) in Q_SET.iter().enumerate() {
+        let e = (last.q_motor[i] - q_set).abs();
         assert!(
             e < 0.01,
-            "joint {i}: q_motor {} vs {}",
-            last.q_motor[i],
-            Q_SET[i]
+            "joint {i}: q_motor {} vs {q_set}",
+            last.q_motor[i]
         );
         assert!(last.qd_motor[i].abs() < 0.05);
         assert!(last.tau_commanded[i].abs() < 5.0);

@@ -5,7 +5,7 @@ mod common;
 use common::*;
 use robot_model::{Coordinates, Data, gravity};
 use sim_plant::plant::Plant;
-use sim_plant::scenario::{FlexConfig, InitialState, PlantConfig, PlantErrors};
+use sim_plant::scenario::{FlexConfig, InitialState, Integrator, PlantConfig, PlantErrors};
 
 const DT: f64 = 1e-3;
 
@@ -293,4 +293,85 @@ fn configuration_mismatches_name_the_field() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("broken.urdf"), "{e}");
+}
+
+/// Max |q_exact - q_frozen| over 0.3 s, with the frozen terms refreshed every `dt`.
+fn frozen_error(flexible: bool, dt: f64) -> f64 {
+    let f = || {
+        if flexible {
+            flex([5e3, 3e3], [5.0, 3.0])
+        } else {
+            None
+        }
+    };
+    let mut exact = pendulum(DOUBLE_PENDULUM_DRIVES, f());
+    let c = PlantConfig {
+        flex: f(),
+        integrator: Integrator::FrozenInertia,
+        ..PlantConfig::default()
+    };
+    let mut frozen = Plant::new(
+        DOUBLE_PENDULUM,
+        Some(DOUBLE_PENDULUM_DRIVES),
+        "double_pendulum",
+        &c,
+        &init(&[0.5, -0.3]),
+    )
+    .unwrap();
+    let mut worst = 0.0_f64;
+    let per_ms = (DT / dt).round() as usize;
+    for k in 0..300 {
+        // A torque that changes every millisecond, held over it as the drives do.
+        let tau = [0.5 * (k as f64 * 0.01).sin(), -0.3];
+        exact.step(&tau, DT).unwrap();
+        for _ in 0..per_ms {
+            frozen.step(&tau, dt).unwrap();
+        }
+        for (a, b) in exact.link_q().iter().zip(frozen.link_q()) {
+            worst = worst.max((a - b).abs());
+        }
+    }
+    worst
+}
+
+#[test]
+fn frozen_inertia_converges_to_exact_integration() {
+    for flexible in [false, true] {
+        let coarse = frozen_error(flexible, DT);
+        let fine = frozen_error(flexible, DT / 2.0);
+        eprintln!(
+            "flex={flexible}: frozen vs exact max |dq| over 0.3 s: {coarse:e} rad at 1 ms, \
+             {fine:e} rad at 0.5 ms"
+        );
+        // A swing of ~1 rad at up to 4 rad/s: held terms cost under 2e-5 rad (measured 4.3e-6),
+        // and halving the hold time divides the error by about 4 (second order).
+        assert!(coarse < 2e-5, "flex={flexible}: {coarse}");
+        assert!(
+            coarse / fine > 3.0,
+            "flex={flexible}: ratio {}",
+            coarse / fine
+        );
+    }
+}
+
+#[test]
+fn frozen_inertia_energy_drift_is_small() {
+    let c = PlantConfig {
+        flex: flex([5e3, 3e3], [0.0, 0.0]),
+        integrator: Integrator::FrozenInertia,
+        ..PlantConfig::default()
+    };
+    let mut p = Plant::new(
+        DOUBLE_PENDULUM,
+        Some(&frictionless_drives()),
+        "double_pendulum",
+        &c,
+        &init(&[0.5, -0.3]),
+    )
+    .unwrap();
+    let (drift, _) = free_run(&mut p, 0.5);
+    eprintln!("frozen flex drift {drift:e} J");
+    // About 10 J change hands between potential and kinetic energy in this swing; measured
+    // drift 2.2e-5 J (the exact integrator: ~1e-11 J).
+    assert!(drift < 1e-4, "energy drift {drift} J");
 }

@@ -284,22 +284,12 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     let mut tau = vec![0.0; n];
     let mut next_step = t0.add_micros(1000);
     let mut last_sync: Option<Instant> = None;
+    // One clock read per wake-up: under UML every syscall is a ptrace round trip.
+    let mut now = clock::now();
+    let mut mask = 0u64;
     for _ in 0..steps {
         // Serve the buses until the next physics step is due.
         loop {
-            flush(&mut joints, &mut buses, &mut stats);
-            let now = clock::now();
-            if now >= next_step {
-                break;
-            }
-            let mut deadline = next_step;
-            for j in &joints {
-                if let Some(t) = j.drive.poll_timeout() {
-                    deadline = deadline.min(t);
-                }
-            }
-            let mask = poller.wait(deadline.micros_since(now))?;
-            let now = clock::now();
             for (b, bus) in buses.iter_mut().enumerate() {
                 if mask & (1 << b) == 0 {
                     continue;
@@ -322,6 +312,7 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                     }
                 }
             }
+            mask = 0;
             for j in &mut joints {
                 if j.drive.poll_timeout().is_some_and(|t| t <= now) {
                     j.drive.handle_timeout(now);
@@ -330,8 +321,19 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                     stats.events += 1;
                 }
             }
+            flush(&mut joints, &mut buses, &mut stats);
+            if now >= next_step {
+                break;
+            }
+            let mut deadline = next_step;
+            for j in &joints {
+                if let Some(t) = j.drive.poll_timeout() {
+                    deadline = deadline.min(t);
+                }
+            }
+            mask = poller.wait(deadline.micros_since(now))?;
+            now = clock::now();
         }
-        let now = clock::now();
         if let (Some(ms), Some(t)) = (args.exit_after_sync_silence_ms, last_sync)
             && now.micros_since(t) >= ms * 1000
         {
@@ -351,6 +353,9 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
             feed(j, &plant);
         }
         next_step = next_step.add_micros(1000);
+        let stepped = now;
+        now = clock::now();
+        stats.max_step_us = stats.max_step_us.max(now.micros_since(stepped));
         // A stall longer than a few cycles: restart the grid rather than rush to catch up.
         if now.micros_since(next_step) > 5000 {
             next_step = now.add_micros(1000);
@@ -359,11 +364,12 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     flush(&mut joints, &mut buses, &mut stats);
     let mut msg = format!(
         "virtual-drives: done after {:.3} s of plant time; syncs {:?}; steps late >1 ms {}, \
-         max lateness {} us; drive events {}; tx dropped {}",
+         max lateness {} us, longest step {} us; drive events {}; tx dropped {}",
         plant.time(),
         syncs,
         stats.late_steps,
         stats.max_late_us,
+        stats.max_step_us,
         stats.events,
         stats.tx_dropped
     );
@@ -380,6 +386,8 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
 #[derive(Default)]
 struct LoopStats {
     late_steps: u64,
+    /// Longest physics step (plant + feedback), µs.
+    max_step_us: u64,
     max_late_us: u64,
     events: u64,
     tx_dropped: u64,
