@@ -1,1 +1,853 @@
+//! Constrained optimal KVS, paper eq 10-13, for J1-J3.
+//!
+//! At the start of each vision period k the VSDC prediction of the target, converted to joint
+//! coordinates (`q_tgt`, `qd_tgt` for the N control steps of the period), defines the QP
+//!
+//! ```text
+//! min  sum_{i=1..N} e_i' S e_i + lambda e_N' S e_N,   e_i = [q_d(i) - q_tgt(i); qd_d(i) - qd_tgt(i)]
+//! s.t. [q_d; qd_d](i) = [I T I; 0 I] [q_d; qd_d](i-1) + [T^2/2 I; T I] qdd_d(i-1)   (eq 11)
+//!      -v_max <= qd_d(i) <= v_max
+//!      -tau_max <= M qdd_d(i) + C qd_d(i) + G <= tau_max   (eq 12, M, C, G frozen at kN)
+//! ```
+//!
+//! with `S = diag(I, mu I)`. Formulation: sparse, with the states as the only variables (6N
+//! variables, 3N equalities, 12N inequalities, banded KKT system; qdd_d is the velocity
+//! difference) rather than condensed (3N variables but a dense 6N x 3N constraint block,
+//! measured ~6.6 ms in clarabel for N = 33) or sparse with states and accelerations (9N
+//! variables, 6N equalities: measured the same 3.1-3.4 ms median as this one before the
+//! settings below, so the smaller form is kept). The CSC structure is
+//! built once; each solve only overwrites numeric values (`update_A/q/b`), so clarabel reuses its
+//! symbolic factorisation. The torque row of step j uses the velocity at the start of step j.
+//!
+//! [`OptimalKvs`] is the 1 kHz side: it hands problems to a worker thread over a crossbeam
+//! channel (never waiting), applies the returned batch plan with the state feedback of eq 13, and
+//! falls back explicitly, counting each case, when a plan fails, is infeasible or late.
 
+use std::thread::JoinHandle;
+use std::time::Instant;
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::ConfigError;
+
+/// Largest horizon the fixed-size request/plan buffers hold (N = 33 at 1 kHz / 30 Hz).
+pub const MAX_HORIZON: usize = 64;
+
+/// Weights, limits and fallback gains of the optimal KVS (J1-J3, motor side).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimalKvsConfig {
+    /// N: control steps per vision period.
+    pub horizon: usize,
+    /// T: control period [s].
+    pub dt: f64,
+    /// lambda: extra weight on the terminal error.
+    pub lambda: f64,
+    /// mu: weight of the velocity error relative to the position error [s^2]; > 0 so the
+    /// Hessian is positive definite.
+    pub mu: f64,
+    /// v_max per joint [rad/s].
+    pub v_max: [f64; 3],
+    /// tau_max per joint [Nm].
+    pub tau_max: [f64; 3],
+    /// Eq 13 state feedback: qdd_d += kp (q_db - q) + kd (qd_db - qd) [1/s^2, 1/s].
+    pub feedback_kp: [f64; 3],
+    pub feedback_kd: [f64; 3],
+    /// A plan that arrives more than this many steps after its request is late and discarded.
+    pub max_plan_delay_steps: usize,
+    /// Past the end of a plan, the plan is extended at constant velocity for this many steps
+    /// before falling back to the joint-space servo.
+    pub max_plan_extension_steps: usize,
+    /// Fallback joint servo: qd_d = qd_tgt + k_safe (q_tgt - q_d), clipped to v_max [1/s].
+    pub fallback_gain: [f64; 3],
+    /// Solver wall-time limit [s]; a plan past it is reported as late.
+    pub solver_time_limit: f64,
+    /// Solver iteration limit.
+    pub solver_max_iter: u32,
+    /// Solver duality-gap and feasibility tolerance.
+    pub solver_tolerance: f64,
+}
+
+impl Default for OptimalKvsConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 33,
+            dt: 0.001,
+            lambda: 10.0,
+            mu: 0.001,
+            v_max: [30.0; 3],
+            tau_max: [4.0, 4.0, 2.0],
+            feedback_kp: [400.0; 3],
+            feedback_kd: [40.0; 3],
+            max_plan_delay_steps: 10,
+            max_plan_extension_steps: 33,
+            fallback_gain: [2.0; 3],
+            solver_time_limit: 0.02,
+            solver_max_iter: 50,
+            solver_tolerance: 1e-8,
+        }
+    }
+}
+
+impl OptimalKvsConfig {
+    /// Check every field; the error names the offending one.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let pos = |name: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::new(
+                    name,
+                    format!("must be finite and > 0, got {v}"),
+                ))
+            }
+        };
+        let nonneg = |name: &'static str, v: f64| {
+            if v.is_finite() && v >= 0.0 {
+                Ok(())
+            } else {
+                Err(ConfigError::new(
+                    name,
+                    format!("must be finite and >= 0, got {v}"),
+                ))
+            }
+        };
+        if self.horizon < 2 || self.horizon > MAX_HORIZON {
+            return Err(ConfigError::new(
+                "kvs.optimal.horizon",
+                format!("must be in 2..={MAX_HORIZON}, got {}", self.horizon),
+            ));
+        }
+        pos("kvs.optimal.dt", self.dt)?;
+        nonneg("kvs.optimal.lambda", self.lambda)?;
+        pos("kvs.optimal.mu", self.mu)?;
+        for v in self.v_max {
+            pos("kvs.optimal.v_max", v)?;
+        }
+        for v in self.tau_max {
+            pos("kvs.optimal.tau_max", v)?;
+        }
+        for v in self.feedback_kp {
+            nonneg("kvs.optimal.feedback_kp", v)?;
+        }
+        for v in self.feedback_kd {
+            nonneg("kvs.optimal.feedback_kd", v)?;
+        }
+        for v in self.fallback_gain {
+            pos("kvs.optimal.fallback_gain", v)?;
+        }
+        pos("kvs.optimal.solver_time_limit", self.solver_time_limit)?;
+        pos("kvs.optimal.solver_tolerance", self.solver_tolerance)?;
+        if self.solver_max_iter == 0 {
+            return Err(ConfigError::new(
+                "kvs.optimal.solver_max_iter",
+                "must be > 0".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One QP instance: initial reference state, targets for steps 1..=N, frozen dynamics.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpProblem {
+    pub id: u64,
+    pub n: usize,
+    pub q0: Vector3<f64>,
+    pub qd0: Vector3<f64>,
+    /// q_tgt(i), qd_tgt(i) for i = 1..=n at index i - 1.
+    pub q_tgt: [Vector3<f64>; MAX_HORIZON],
+    pub qd_tgt: [Vector3<f64>; MAX_HORIZON],
+    /// M(kN), C(kN), G(kN) of the simplified J1-J3 model (motor side).
+    pub m: Matrix3<f64>,
+    pub c: Matrix3<f64>,
+    pub g: Vector3<f64>,
+}
+
+impl Default for QpProblem {
+    fn default() -> Self {
+        Self {
+            id: 0,
+            n: 0,
+            q0: Vector3::zeros(),
+            qd0: Vector3::zeros(),
+            q_tgt: [Vector3::zeros(); MAX_HORIZON],
+            qd_tgt: [Vector3::zeros(); MAX_HORIZON],
+            m: Matrix3::identity(),
+            c: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        }
+    }
+}
+
+/// Outcome of one solve.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum PlanStatus {
+    #[default]
+    Solved,
+    Infeasible,
+    /// Iteration or time limit, numerical trouble, or bad input.
+    Failed,
+}
+
+/// Batch solution: x_i = (q[i-1], qd[i-1]) for i = 1..=n; qdd[j] acts from step j to j + 1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpPlan {
+    pub id: u64,
+    pub n: usize,
+    pub status: PlanStatus,
+    pub q: [Vector3<f64>; MAX_HORIZON],
+    pub qd: [Vector3<f64>; MAX_HORIZON],
+    pub qdd: [Vector3<f64>; MAX_HORIZON],
+    /// Wall time of update + solve [s] (0 for the inline backend in lockstep runs is not forced;
+    /// it is diagnostics only and never feeds the control law).
+    pub solve_time: f64,
+    pub iterations: u32,
+}
+
+impl Default for QpPlan {
+    fn default() -> Self {
+        Self {
+            id: 0,
+            n: 0,
+            status: PlanStatus::Failed,
+            q: [Vector3::zeros(); MAX_HORIZON],
+            qd: [Vector3::zeros(); MAX_HORIZON],
+            qdd: [Vector3::zeros(); MAX_HORIZON],
+            solve_time: 0.0,
+            iterations: 0,
+        }
+    }
+}
+
+/// The QP with its preallocated sparse structure and clarabel solver.
+pub struct OptimalKvsQp {
+    cfg: OptimalKvsConfig,
+    n: usize,
+    p: CscMatrix<f64>,
+    a: CscMatrix<f64>,
+    qv: Vec<f64>,
+    b: Vec<f64>,
+    cones: Vec<SupportedConeT<f64>>,
+    solver: Option<DefaultSolver<f64>>,
+    /// Apply `cfg.solver_time_limit` (worker). Off for inline/lockstep solves, whose result
+    /// must not depend on how loaded the machine is.
+    time_limited: bool,
+}
+
+// Variable layout per stage j in 0..N: [q_{j+1} (3), qd_{j+1} (3)] at 6 j. The acceleration is
+// not a variable: qdd_d(j) = (qd_{j+1} - qd_j) / T, which with the trapezoid position update
+// q_{j+1} = q_j + T (qd_j + qd_{j+1}) / 2 is exactly the double integrator of eq 11.
+const STAGE: usize = 6;
+
+impl OptimalKvsQp {
+    /// Allocate the structure for `cfg.horizon`; the solver itself is created on the first
+    /// solve so its equilibration sees real values of M and C.
+    pub fn new(cfg: OptimalKvsConfig) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let n = cfg.horizon;
+        let nvar = STAGE * n;
+        let nrow = 15 * n;
+        // P: diagonal weights S = diag(I, mu I), (1 + lambda) S on the terminal state.
+        let mut pdiag = vec![0.0; nvar];
+        for j in 0..n {
+            let w = if j + 1 == n { 1.0 + cfg.lambda } else { 1.0 };
+            for a in 0..3 {
+                pdiag[STAGE * j + a] = w;
+                pdiag[STAGE * j + 3 + a] = w * cfg.mu;
+            }
+        }
+        let p = CscMatrix::new(nvar, nvar, (0..=nvar).collect(), (0..nvar).collect(), pdiag);
+        let mut colptr = Vec::with_capacity(nvar + 1);
+        let mut rowval = Vec::new();
+        let mut nzval = Vec::new();
+        colptr.push(0);
+        let mut col = 0usize;
+        Self::emit(
+            n,
+            cfg.dt,
+            &Matrix3::identity(),
+            &Matrix3::zeros(),
+            |c, r, v| {
+                while col < c {
+                    colptr.push(rowval.len());
+                    col += 1;
+                }
+                rowval.push(r);
+                nzval.push(v);
+            },
+        );
+        while colptr.len() < nvar + 1 {
+            colptr.push(rowval.len());
+        }
+        let a = CscMatrix::new(nrow, nvar, colptr, rowval, nzval);
+        debug_assert!(a.check_format().is_ok());
+        Ok(Self {
+            n,
+            p,
+            a,
+            qv: vec![0.0; nvar],
+            b: vec![0.0; nrow],
+            cones: vec![
+                SupportedConeT::ZeroConeT(3 * n),
+                SupportedConeT::NonnegativeConeT(12 * n),
+            ],
+            solver: None,
+            time_limited: true,
+            cfg,
+        })
+    }
+
+    /// Same as [`OptimalKvsQp::new`], choosing whether the wall-time limit applies.
+    pub fn with_time_limit(cfg: OptimalKvsConfig, time_limited: bool) -> Result<Self, ConfigError> {
+        let mut qp = Self::new(cfg)?;
+        qp.time_limited = time_limited;
+        Ok(qp)
+    }
+
+    pub fn horizon(&self) -> usize {
+        self.n
+    }
+
+    /// Emit the entries of A column by column, rows ascending within a column. Used once for the
+    /// structure and on every solve for the values, so both always agree.
+    ///
+    /// Rows: [0, 3N) position dynamics (zero cone), [3N, 9N) velocity limits, [9N, 15N) torque
+    /// limits of eq 12 written as (M / T) qd_{j+1} + (C - M / T) qd_j <= tau_max - G (and the
+    /// mirrored lower bound).
+    fn emit(
+        n: usize,
+        t: f64,
+        m: &Matrix3<f64>,
+        c: &Matrix3<f64>,
+        mut sink: impl FnMut(usize, usize, f64),
+    ) {
+        let vel0 = 3 * n;
+        let tau0 = 9 * n;
+        let m_t = m / t;
+        let c_m = c - m_t;
+        for j in 0..n {
+            let base = STAGE * j;
+            for a in 0..3 {
+                let col = base + a;
+                sink(col, 3 * j + a, 1.0);
+                if j + 1 < n {
+                    sink(col, 3 * (j + 1) + a, -1.0);
+                }
+            }
+            for b in 0..3 {
+                let col = base + 3 + b;
+                sink(col, 3 * j + b, -0.5 * t);
+                if j + 1 < n {
+                    sink(col, 3 * (j + 1) + b, -0.5 * t);
+                }
+                sink(col, vel0 + 6 * j + b, 1.0);
+                sink(col, vel0 + 6 * j + 3 + b, -1.0);
+                for a in 0..3 {
+                    sink(col, tau0 + 6 * j + a, m_t[(a, b)]);
+                }
+                for a in 0..3 {
+                    sink(col, tau0 + 6 * j + 3 + a, -m_t[(a, b)]);
+                }
+                if j + 1 < n {
+                    for a in 0..3 {
+                        sink(col, tau0 + 6 * (j + 1) + a, c_m[(a, b)]);
+                    }
+                    for a in 0..3 {
+                        sink(col, tau0 + 6 * (j + 1) + 3 + a, -c_m[(a, b)]);
+                    }
+                }
+            }
+        }
+    }
+
+    fn fill_vectors(&mut self, pr: &QpProblem) {
+        let n = self.n;
+        let t = self.cfg.dt;
+        let lambda = self.cfg.lambda;
+        let mu = self.cfg.mu;
+        for j in 0..n {
+            let w = if j + 1 == n { 1.0 + lambda } else { 1.0 };
+            for a in 0..3 {
+                self.qv[STAGE * j + a] = -w * pr.q_tgt[j][a];
+                self.qv[STAGE * j + 3 + a] = -w * mu * pr.qd_tgt[j][a];
+            }
+        }
+        self.b.iter_mut().for_each(|v| *v = 0.0);
+        for a in 0..3 {
+            self.b[a] = pr.q0[a] + 0.5 * t * pr.qd0[a];
+        }
+        let vel0 = 3 * n;
+        let tau0 = 9 * n;
+        let first = (pr.c - pr.m / t) * pr.qd0;
+        for j in 0..n {
+            for a in 0..3 {
+                self.b[vel0 + 6 * j + a] = self.cfg.v_max[a];
+                self.b[vel0 + 6 * j + 3 + a] = self.cfg.v_max[a];
+                let extra = if j == 0 { first[a] } else { 0.0 };
+                self.b[tau0 + 6 * j + a] = self.cfg.tau_max[a] - pr.g[a] - extra;
+                self.b[tau0 + 6 * j + 3 + a] = self.cfg.tau_max[a] + pr.g[a] + extra;
+            }
+        }
+        let mut k = 0;
+        let nz = &mut self.a.nzval;
+        Self::emit(n, t, &pr.m, &pr.c, |_, _, v| {
+            nz[k] = v;
+            k += 1;
+        });
+    }
+
+    fn settings(&self) -> DefaultSettings<f64> {
+        DefaultSettings {
+            verbose: false,
+            presolve_enable: false,
+            input_sparse_dropzeros: false,
+            max_iter: self.cfg.solver_max_iter,
+            time_limit: if self.time_limited {
+                self.cfg.solver_time_limit
+            } else {
+                f64::INFINITY
+            },
+            // Measured on this machine (benches/qp.rs, thread CPU time): equilibration off and
+            // iterative refinement to 1e-9 cut the median from 3.2 ms to 2.0 ms with the same
+            // iteration count; the problem is already well scaled (unit weights, M / T ~ 10).
+            max_threads: 1,
+            tol_gap_abs: self.cfg.solver_tolerance,
+            tol_gap_rel: self.cfg.solver_tolerance,
+            tol_feas: self.cfg.solver_tolerance,
+            equilibrate_enable: false,
+            iterative_refinement_reltol: 1e-9,
+            iterative_refinement_abstol: 1e-10,
+            ..DefaultSettings::default()
+        }
+    }
+
+    /// Update the numeric data and solve; the plan is written into `out`.
+    pub fn solve(&mut self, pr: &QpProblem, out: &mut QpPlan) {
+        let start = Instant::now();
+        out.id = pr.id;
+        out.n = self.n;
+        out.iterations = 0;
+        let finite = pr
+            .q0
+            .iter()
+            .chain(pr.qd0.iter())
+            .chain(pr.m.iter())
+            .chain(pr.c.iter())
+            .chain(pr.g.iter())
+            .all(|v| v.is_finite())
+            && pr.q_tgt[..self.n]
+                .iter()
+                .chain(pr.qd_tgt[..self.n].iter())
+                .all(|v| v.iter().all(|x| x.is_finite()));
+        if pr.n != self.n || !finite {
+            out.status = PlanStatus::Failed;
+            out.solve_time = start.elapsed().as_secs_f64();
+            return;
+        }
+        self.fill_vectors(pr);
+        let solver = match &mut self.solver {
+            Some(s) => {
+                let ok = s.update_A(&self.a.nzval).is_ok()
+                    && s.update_q(&self.qv).is_ok()
+                    && s.update_b(&self.b).is_ok();
+                if !ok {
+                    out.status = PlanStatus::Failed;
+                    out.solve_time = start.elapsed().as_secs_f64();
+                    return;
+                }
+                s
+            }
+            None => {
+                let settings = self.settings();
+                match DefaultSolver::new(&self.p, &self.qv, &self.a, &self.b, &self.cones, settings)
+                {
+                    Ok(s) => self.solver.insert(s),
+                    Err(_) => {
+                        out.status = PlanStatus::Failed;
+                        out.solve_time = start.elapsed().as_secs_f64();
+                        return;
+                    }
+                }
+            }
+        };
+        solver.solve();
+        let sol = &solver.solution;
+        out.iterations = sol.iterations;
+        out.status = match sol.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => PlanStatus::Solved,
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                PlanStatus::Infeasible
+            }
+            _ => PlanStatus::Failed,
+        };
+        let mut qd_prev = pr.qd0;
+        for j in 0..self.n {
+            for a in 0..3 {
+                out.q[j][a] = sol.x[STAGE * j + a];
+                out.qd[j][a] = sol.x[STAGE * j + 3 + a];
+            }
+            out.qdd[j] = (out.qd[j] - qd_prev) / self.cfg.dt;
+            qd_prev = out.qd[j];
+        }
+        out.solve_time = start.elapsed().as_secs_f64();
+    }
+}
+
+/// Where the 1 kHz reference of this step came from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum ReferenceSource {
+    /// Batch plan with eq 13 feedback.
+    #[default]
+    Plan,
+    /// Past the end of the last plan: extended at constant terminal velocity (plus feedback).
+    PlanExtended,
+    /// No usable plan: joint-space servo on the latest targets with the safe gain.
+    Fallback,
+    /// Not started: holding the measured position.
+    Hold,
+}
+
+/// Counters reported in the controller status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct OptimalKvsCounters {
+    pub requests: u64,
+    pub plans_applied: u64,
+    pub failed: u64,
+    pub infeasible: u64,
+    pub late: u64,
+    /// Request dropped because the worker was still busy with the previous one.
+    pub busy: u64,
+    /// Control steps spent in the fallback servo.
+    pub fallback_steps: u64,
+}
+
+/// Joint-space targets of the next vision period and the frozen model, given at the start of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HorizonInput<'a> {
+    /// q_tgt(i), qd_tgt(i) for i = 1..=N.
+    pub q_tgt: &'a [Vector3<f64>],
+    pub qd_tgt: &'a [Vector3<f64>],
+    pub m: Matrix3<f64>,
+    pub c: Matrix3<f64>,
+    pub g: Vector3<f64>,
+}
+
+/// Inputs of one 1 kHz step of the optimal KVS.
+#[derive(Debug, Clone, Copy)]
+pub struct OptimalKvsInputs<'a> {
+    /// Measured J1-J3 position and velocity (motor side).
+    pub q: Vector3<f64>,
+    pub qd: Vector3<f64>,
+    /// Present at the first step of a vision period.
+    pub horizon: Option<HorizonInput<'a>>,
+}
+
+/// Reference for RDC.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct KvsReference3 {
+    pub q_d: Vector3<f64>,
+    pub qd_d: Vector3<f64>,
+    pub qdd_d: Vector3<f64>,
+    pub source: ReferenceSource,
+    /// Latest plan's solve time [s] (diagnostics).
+    pub last_solve_time: f64,
+}
+
+enum Backend {
+    Inline(Box<OptimalKvsQp>, Box<QpPlan>),
+    Worker {
+        tx: Option<Sender<QpProblem>>,
+        rx: Receiver<QpPlan>,
+        handle: Option<JoinHandle<()>>,
+    },
+}
+
+/// Time constant [s] of the velocity lag in the fallback servo and in hold.
+const FALLBACK_LAG: f64 = 0.02;
+
+/// The 1 kHz side of the optimal KVS. Allocation-free per step after [`OptimalKvs::new`].
+pub struct OptimalKvs {
+    cfg: OptimalKvsConfig,
+    backend: Backend,
+    request: Box<QpProblem>,
+    plan: Box<QpPlan>,
+    /// Step at which the active plan's x_0 applies; None before the first plan.
+    plan_start: Option<i64>,
+    /// Step and id of the outstanding request.
+    pending: Option<(i64, u64)>,
+    next_id: u64,
+    /// Latest targets, for the fallback servo: (start step, q_tgt, qd_tgt, n).
+    tgt_start: Option<i64>,
+    tgt_q: [Vector3<f64>; MAX_HORIZON],
+    tgt_qd: [Vector3<f64>; MAX_HORIZON],
+    /// Reference state output at the last step (continuity across sources).
+    last: KvsReference3,
+    started: bool,
+    counters: OptimalKvsCounters,
+}
+
+impl OptimalKvs {
+    /// `threaded` = true solves on a worker thread (real time); false solves inline at the
+    /// request step, which makes lockstep runs repeatable.
+    pub fn new(cfg: OptimalKvsConfig, threaded: bool) -> Result<Self, ConfigError> {
+        let qp = OptimalKvsQp::with_time_limit(cfg.clone(), threaded)?;
+        let backend = if threaded {
+            let (tx, rx_req) = bounded::<QpProblem>(1);
+            let (tx_plan, rx) = bounded::<QpPlan>(1);
+            let mut qp = qp;
+            let handle = std::thread::Builder::new()
+                .name("kvs-qp".into())
+                .spawn(move || {
+                    let mut plan = Box::<QpPlan>::default();
+                    for req in rx_req.iter() {
+                        qp.solve(&req, &mut plan);
+                        if tx_plan.send(*plan).is_err() {
+                            break;
+                        }
+                    }
+                })
+                .map_err(|e| {
+                    ConfigError::new("kvs.optimal", format!("cannot spawn QP worker: {e}"))
+                })?;
+            Backend::Worker {
+                tx: Some(tx),
+                rx,
+                handle: Some(handle),
+            }
+        } else {
+            Backend::Inline(Box::new(qp), Box::default())
+        };
+        Ok(Self {
+            cfg,
+            backend,
+            request: Box::default(),
+            plan: Box::default(),
+            plan_start: None,
+            pending: None,
+            next_id: 1,
+            tgt_start: None,
+            tgt_q: [Vector3::zeros(); MAX_HORIZON],
+            tgt_qd: [Vector3::zeros(); MAX_HORIZON],
+            last: KvsReference3::default(),
+            started: false,
+            counters: OptimalKvsCounters::default(),
+        })
+    }
+
+    pub fn counters(&self) -> OptimalKvsCounters {
+        self.counters
+    }
+
+    /// True when the worker has a finished plan waiting to be collected by the next step
+    /// (always false inline). Lets tests and lockstep runs wait outside the 1 kHz step.
+    pub fn plan_ready(&self) -> bool {
+        match &self.backend {
+            Backend::Worker { rx, .. } => !rx.is_empty(),
+            Backend::Inline(..) => false,
+        }
+    }
+
+    /// True while a request is outstanding.
+    pub fn plan_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    pub fn config(&self) -> &OptimalKvsConfig {
+        &self.cfg
+    }
+
+    /// Restart the reference at the measured state (arming).
+    pub fn reset(&mut self, q: Vector3<f64>, qd: Vector3<f64>) {
+        self.last = KvsReference3 {
+            q_d: q,
+            qd_d: qd,
+            qdd_d: Vector3::zeros(),
+            source: ReferenceSource::Hold,
+            last_solve_time: self.last.last_solve_time,
+        };
+        self.plan_start = None;
+        self.pending = None;
+        self.tgt_start = None;
+        self.started = true;
+    }
+
+    fn accept(&mut self, plan: &QpPlan, now_step: i64) {
+        let Some((req_step, id)) = self.pending else {
+            return;
+        };
+        if plan.id != id {
+            return; // stale answer to a superseded request
+        }
+        self.pending = None;
+        self.last.last_solve_time = plan.solve_time;
+        match plan.status {
+            PlanStatus::Solved => {}
+            PlanStatus::Infeasible => {
+                self.counters.infeasible += 1;
+                return;
+            }
+            PlanStatus::Failed => {
+                self.counters.failed += 1;
+                return;
+            }
+        }
+        let threaded = matches!(self.backend, Backend::Worker { .. });
+        if now_step - req_step > self.cfg.max_plan_delay_steps as i64
+            || (threaded && plan.solve_time > self.cfg.solver_time_limit)
+        {
+            self.counters.late += 1;
+            return;
+        }
+        *self.plan = *plan;
+        self.plan_start = Some(req_step);
+        self.counters.plans_applied += 1;
+    }
+
+    /// One control step at step index `now_step` (1 step = `cfg.dt`).
+    pub fn step(&mut self, now_step: i64, inp: &OptimalKvsInputs, out: &mut KvsReference3) {
+        if !self.started {
+            self.reset(inp.q, inp.qd);
+        }
+        // 1. Collect a finished plan, never waiting.
+        if let Backend::Worker { rx, .. } = &self.backend
+            && let Ok(plan) = rx.try_recv()
+        {
+            self.accept(&plan, now_step);
+        }
+        // 2. The reference of this step from the active plan.
+        let n = self.cfg.horizon as i64;
+        let mut x_q = self.last.q_d;
+        let mut x_qd = self.last.qd_d;
+        let mut u = Vector3::zeros();
+        let mut source = ReferenceSource::Fallback;
+        if let Some(start) = self.plan_start {
+            let i = now_step - start;
+            if (0..n).contains(&i) {
+                let iu = i as usize;
+                if iu > 0 {
+                    x_q = self.plan.q[iu - 1];
+                    x_qd = self.plan.qd[iu - 1];
+                }
+                u = self.plan.qdd[iu];
+                source = ReferenceSource::Plan;
+            } else if i >= n && i - n <= self.cfg.max_plan_extension_steps as i64 {
+                // x_N is plan.q[N - 1]; beyond it, constant terminal velocity.
+                let last = self.cfg.horizon - 1;
+                let extra = (i - n) as f64 * self.cfg.dt;
+                x_q = self.plan.q[last] + self.plan.qd[last] * extra;
+                x_qd = self.plan.qd[last];
+                source = ReferenceSource::PlanExtended;
+            }
+        }
+        if source == ReferenceSource::Fallback {
+            if let Some(ts) = self.tgt_start {
+                // Joint-space servo on the latest targets (the Jacobian law with J = I, since the
+                // targets are already in joint coordinates), with the safe gain and v_max.
+                let i = (now_step - ts).clamp(1, n) as usize;
+                let beyond = (now_step - ts - n).max(0) as f64 * self.cfg.dt;
+                let q_t = self.tgt_q[i - 1] + self.tgt_qd[i - 1] * beyond;
+                let qd_t = self.tgt_qd[i - 1];
+                let mut qd_cmd = Vector3::zeros();
+                for a in 0..3 {
+                    let v = qd_t[a] + self.cfg.fallback_gain[a] * (q_t[a] - self.last.q_d[a]);
+                    qd_cmd[a] = v.clamp(-self.cfg.v_max[a], self.cfg.v_max[a]);
+                }
+                // First-order lag towards qd_cmd keeps the reference acceleration bounded.
+                u = (qd_cmd - self.last.qd_d) / FALLBACK_LAG;
+                x_qd = self.last.qd_d + u * self.cfg.dt;
+                x_q = self.last.q_d + 0.5 * (self.last.qd_d + x_qd) * self.cfg.dt;
+                self.counters.fallback_steps += 1;
+            } else {
+                source = ReferenceSource::Hold;
+                u = -self.last.qd_d / FALLBACK_LAG;
+                x_qd = self.last.qd_d + u * self.cfg.dt;
+                x_q = self.last.q_d + 0.5 * (self.last.qd_d + x_qd) * self.cfg.dt;
+            }
+        }
+        // 3. Eq 13: batch feedforward plus state feedback on the measured joint state.
+        let mut qdd = u;
+        if matches!(
+            source,
+            ReferenceSource::Plan | ReferenceSource::PlanExtended
+        ) {
+            for a in 0..3 {
+                qdd[a] += self.cfg.feedback_kp[a] * (x_q[a] - inp.q[a])
+                    + self.cfg.feedback_kd[a] * (x_qd[a] - inp.qd[a]);
+            }
+        }
+        out.q_d = x_q;
+        out.qd_d = x_qd;
+        out.qdd_d = qdd;
+        out.source = source;
+        out.last_solve_time = self.last.last_solve_time;
+        self.last = *out;
+        // 4. A new vision period: request the next plan from this step's reference state.
+        if let Some(h) = inp.horizon {
+            self.request_plan(now_step, &h, x_q, x_qd);
+        }
+    }
+
+    fn request_plan(
+        &mut self,
+        now_step: i64,
+        h: &HorizonInput,
+        q0: Vector3<f64>,
+        qd0: Vector3<f64>,
+    ) {
+        let n = self.cfg.horizon;
+        if h.q_tgt.len() < n || h.qd_tgt.len() < n {
+            self.counters.failed += 1;
+            return;
+        }
+        self.tgt_q[..n].copy_from_slice(&h.q_tgt[..n]);
+        self.tgt_qd[..n].copy_from_slice(&h.qd_tgt[..n]);
+        self.tgt_start = Some(now_step);
+        let id = self.next_id;
+        self.next_id += 1;
+        let r = &mut self.request;
+        r.id = id;
+        r.n = n;
+        r.q0 = q0;
+        r.qd0 = qd0;
+        r.q_tgt[..n].copy_from_slice(&h.q_tgt[..n]);
+        r.qd_tgt[..n].copy_from_slice(&h.qd_tgt[..n]);
+        r.m = h.m;
+        r.c = h.c;
+        r.g = h.g;
+        self.counters.requests += 1;
+        match &mut self.backend {
+            Backend::Inline(qp, plan) => {
+                qp.solve(&self.request, plan);
+                self.pending = Some((now_step, id));
+                let p = **plan;
+                self.accept(&p, now_step);
+            }
+            Backend::Worker { tx: Some(tx), .. } => match tx.try_send(*self.request) {
+                Ok(()) => self.pending = Some((now_step, id)),
+                Err(TrySendError::Full(_)) => self.counters.busy += 1,
+                Err(TrySendError::Disconnected(_)) => self.counters.failed += 1,
+            },
+            Backend::Worker { tx: None, .. } => self.counters.failed += 1,
+        }
+    }
+}
+
+impl Drop for OptimalKvs {
+    fn drop(&mut self) {
+        if let Backend::Worker { tx, handle, .. } = &mut self.backend {
+            tx.take();
+            if let Some(h) = handle.take() {
+                // The worker exits once the request channel closes; its result is irrelevant.
+                let _ = h.join();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

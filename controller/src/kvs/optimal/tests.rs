@@ -1,0 +1,260 @@
+use super::*;
+use nalgebra::{DMatrix, DVector};
+
+fn problem(cfg: &OptimalKvsConfig, q_goal: Vector3<f64>, qd_goal: Vector3<f64>) -> QpProblem {
+    let mut pr = QpProblem {
+        id: 1,
+        n: cfg.horizon,
+        m: Matrix3::new(0.02, 0.004, 0.0, 0.004, 0.015, 0.002, 0.0, 0.002, 0.008),
+        c: Matrix3::new(0.001, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, 0.0005),
+        g: Vector3::new(0.0, 1.5, 0.6),
+        ..QpProblem::default()
+    };
+    for i in 0..cfg.horizon {
+        let t = (i + 1) as f64 * cfg.dt;
+        pr.q_tgt[i] = q_goal + qd_goal * t;
+        pr.qd_tgt[i] = qd_goal;
+    }
+    pr
+}
+
+/// Independent check: the same QP without inequality constraints, condensed and solved densely.
+fn unconstrained_reference(cfg: &OptimalKvsConfig, pr: &QpProblem) -> DVector<f64> {
+    let n = cfg.horizon;
+    let t = cfg.dt;
+    // Per joint the problem decouples; build for each joint a 2N x N map from u to states.
+    let mut u_all = DVector::zeros(3 * n);
+    for a in 0..3 {
+        let mut gq = DMatrix::zeros(n, n);
+        let mut gv = DMatrix::zeros(n, n);
+        let mut q_free = DVector::zeros(n);
+        let mut v_free = DVector::zeros(n);
+        for i in 1..=n {
+            let ti = i as f64 * t;
+            q_free[i - 1] = pr.q0[a] + pr.qd0[a] * ti;
+            v_free[i - 1] = pr.qd0[a];
+            for j in 0..i {
+                // u_j acts for (i - j) steps.
+                let k = (i - j) as f64;
+                gq[(i - 1, j)] = t * t * (k - 0.5);
+                gv[(i - 1, j)] = t;
+            }
+        }
+        let mut w = DVector::from_element(n, 1.0);
+        w[n - 1] += cfg.lambda;
+        let wq = DMatrix::from_diagonal(&w);
+        let wv = DMatrix::from_diagonal(&(w.clone() * cfg.mu));
+        let eq = DVector::from_fn(n, |i, _| pr.q_tgt[i][a]) - q_free;
+        let ev = DVector::from_fn(n, |i, _| pr.qd_tgt[i][a]) - v_free;
+        let h = gq.transpose() * &wq * &gq + gv.transpose() * &wv * &gv;
+        let g = gq.transpose() * &wq * eq + gv.transpose() * &wv * ev;
+        let u = h.cholesky().unwrap().solve(&g);
+        for j in 0..n {
+            u_all[3 * j + a] = u[j];
+        }
+    }
+    u_all
+}
+
+#[test]
+fn unconstrained_solution_matches_dense_condensed_solve() {
+    let cfg = OptimalKvsConfig {
+        v_max: [1e4; 3],
+        tau_max: [1e6; 3],
+        ..OptimalKvsConfig::default()
+    };
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+    let mut pr = problem(
+        &cfg,
+        Vector3::new(0.3, -0.2, 0.1),
+        Vector3::new(1.0, 0.0, -0.5),
+    );
+    pr.qd0 = Vector3::new(0.2, 0.1, 0.0);
+    let mut plan = QpPlan::default();
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Solved);
+    let u_ref = unconstrained_reference(&cfg, &pr);
+    let scale = u_ref.amax();
+    let mut worst = 0.0f64;
+    for j in 0..cfg.horizon {
+        for a in 0..3 {
+            worst = worst.max((plan.qdd[j][a] - u_ref[3 * j + a]).abs());
+        }
+    }
+    assert!(worst < 1e-4 * scale, "worst {worst} of scale {scale}");
+    // The state sequence obeys the double integrator of eq 11.
+    let (mut q, mut qd) = (pr.q0, pr.qd0);
+    for j in 0..cfg.horizon {
+        q += qd * cfg.dt + plan.qdd[j] * (0.5 * cfg.dt * cfg.dt);
+        qd += plan.qdd[j] * cfg.dt;
+        assert!((q - plan.q[j]).amax() < 1e-7);
+        assert!((qd - plan.qd[j]).amax() < 1e-6);
+    }
+}
+
+#[test]
+fn torque_and_velocity_limits_hold_when_the_target_is_far() {
+    let cfg = OptimalKvsConfig {
+        v_max: [3.0, 3.0, 3.0],
+        ..OptimalKvsConfig::default()
+    };
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+    let pr = problem(&cfg, Vector3::new(2.0, -1.5, 1.0), Vector3::zeros());
+    let mut plan = QpPlan::default();
+    // Solve twice: the second goes through the value-update path.
+    qp.solve(&pr, &mut plan);
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Solved);
+    let mut max_ratio = 0.0f64;
+    let mut qd_prev = pr.qd0;
+    for j in 0..cfg.horizon {
+        let tau = pr.m * plan.qdd[j] + pr.c * qd_prev + pr.g;
+        for a in 0..3 {
+            let r = tau[a].abs() / cfg.tau_max[a];
+            assert!(
+                r <= 1.0 + 1e-5,
+                "step {j} joint {a}: tau {} limit {}",
+                tau[a],
+                cfg.tau_max[a]
+            );
+            max_ratio = max_ratio.max(r);
+            assert!(plan.qd[j][a].abs() <= cfg.v_max[a] + 1e-5);
+        }
+        qd_prev = plan.qd[j];
+    }
+    // The limits are active: an unconstrained move to 2 rad in 33 ms needs far more torque.
+    assert!(max_ratio > 0.999, "torque limit not reached: {max_ratio}");
+}
+
+#[test]
+fn impossible_start_velocity_is_reported_infeasible() {
+    let cfg = OptimalKvsConfig {
+        v_max: [1.0; 3],
+        tau_max: [0.01; 3],
+        ..OptimalKvsConfig::default()
+    };
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+    let mut pr = problem(&cfg, Vector3::zeros(), Vector3::zeros());
+    pr.g = Vector3::zeros();
+    pr.qd0 = Vector3::new(20.0, 0.0, 0.0); // cannot brake to 1 rad/s in one step with 0.01 Nm
+    let mut plan = QpPlan::default();
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Infeasible);
+    // Bad numbers are refused without calling the solver.
+    pr.qd0 = Vector3::new(f64::NAN, 0.0, 0.0);
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Failed);
+}
+
+/// A perfectly tracking plant (q = q_d one step later) driven by OptimalKvs towards a target
+/// moving at constant velocity; returns the final position error and the KVS.
+fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, OptimalKvs) {
+    let cfg = kvs.config().clone();
+    let n = cfg.horizon;
+    let v_t = Vector3::new(0.5, -0.3, 0.2);
+    let q_t0 = Vector3::new(0.8, 0.4, -0.3);
+    let target = |k: i64| q_t0 + v_t * (k as f64 * cfg.dt);
+    let mut q = Vector3::zeros();
+    let mut qd = Vector3::zeros();
+    let mut out = KvsReference3::default();
+    let mut tq = vec![Vector3::zeros(); n];
+    let mut tqd = vec![Vector3::zeros(); n];
+    for k in 0..steps {
+        let new_period = k % n as i64 == 0;
+        if new_period {
+            for i in 0..n {
+                tq[i] = target(k + 1 + i as i64);
+                tqd[i] = v_t;
+            }
+        }
+        let horizon = new_period.then(|| HorizonInput {
+            q_tgt: &tq,
+            qd_tgt: &tqd,
+            m: Matrix3::from_diagonal_element(0.01),
+            c: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        });
+        kvs.step(k, &OptimalKvsInputs { q, qd, horizon }, &mut out);
+        assert!(
+            out.q_d
+                .iter()
+                .chain(out.qdd_d.iter())
+                .all(|v| v.is_finite())
+        );
+        // Ideal RDC: the joint follows the reference exactly.
+        q = out.q_d;
+        qd = out.qd_d;
+        if wait_for_worker && new_period {
+            let mut spins = 0;
+            while kvs.plan_pending() && !kvs.plan_ready() && spins < 50_000 {
+                std::thread::sleep(std::time::Duration::from_micros(100));
+                spins += 1;
+            }
+        }
+    }
+    ((q - target(steps - 1)).norm(), kvs)
+}
+
+#[test]
+fn inline_kvs_converges_to_moving_target_within_limits() {
+    let kvs = OptimalKvs::new(OptimalKvsConfig::default(), false).unwrap();
+    let (err, kvs) = run_kvs(kvs, 2000, false);
+    let c = kvs.counters();
+    assert!(err < 1e-3, "final error {err} rad");
+    assert_eq!(c.requests, 61);
+    assert_eq!(c.plans_applied, 61);
+    assert_eq!(
+        c.failed + c.infeasible + c.late + c.busy + c.fallback_steps,
+        0
+    );
+}
+
+#[test]
+fn worker_thread_plans_are_applied() {
+    // No wall-time limit: this tests the plumbing, not the machine's load.
+    let cfg = OptimalKvsConfig {
+        solver_time_limit: 1e3,
+        ..OptimalKvsConfig::default()
+    };
+    let kvs = OptimalKvs::new(cfg, true).unwrap();
+    let (err, kvs) = run_kvs(kvs, 2000, true);
+    let c = kvs.counters();
+    assert!(err < 1e-3, "final error {err} rad");
+    assert_eq!(c.plans_applied, c.requests, "{c:?}");
+}
+
+#[test]
+fn late_plans_fall_back_to_the_safe_servo_and_are_counted() {
+    // With zero allowed delay every worker plan (collected at least one step later) is late.
+    let cfg = OptimalKvsConfig {
+        max_plan_delay_steps: 0,
+        solver_time_limit: 1e3,
+        ..OptimalKvsConfig::default()
+    };
+    let kvs = OptimalKvs::new(cfg, true).unwrap();
+    let (err, kvs) = run_kvs(kvs, 4000, true);
+    let c = kvs.counters();
+    assert_eq!(c.plans_applied, 0);
+    assert_eq!(c.late, c.requests, "{c:?}");
+    assert!(c.fallback_steps > 3900, "{c:?}");
+    // The safe servo (gain 2/s) still converges on a constant-velocity target, with the
+    // velocity-lag error v / k = 0.62 / 2 rad shrinking as the servo tracks qd_tgt.
+    assert!(err < 0.02, "final error {err}");
+}
+
+#[test]
+fn config_errors_name_the_field() {
+    let bad = OptimalKvsConfig {
+        horizon: 1000,
+        ..OptimalKvsConfig::default()
+    };
+    assert_eq!(
+        OptimalKvsQp::new(bad).err().unwrap().field,
+        "kvs.optimal.horizon"
+    );
+    let bad = OptimalKvsConfig {
+        tau_max: [1.0, 0.0, 1.0],
+        ..OptimalKvsConfig::default()
+    };
+    assert_eq!(bad.validate().unwrap_err().field, "kvs.optimal.tau_max");
+}
