@@ -13,8 +13,10 @@
 //! Both take a [`Cmd`] (program, arguments, environment, working directory) and give back an
 //! [`Output`]. The probe binaries in `src/bin/` are what the tests run inside.
 
+pub mod bench;
 pub mod netns;
 mod proc;
+pub mod report;
 mod rundir;
 mod shell;
 pub mod vcan;

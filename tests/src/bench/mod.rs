@@ -1,0 +1,3 @@
+//! The bench runner: scenario files ([`scenario`]) and the process supervisor.
+
+pub mod scenario;

@@ -1,0 +1,288 @@
+//! Markdown renderings of [`Metrics`]: one run, and two runs side by side.
+
+use std::fmt::Write;
+
+use super::metrics::Metrics;
+
+/// One row of the summary table: label, unit, and the value of a run if it has one.
+struct Row {
+    label: &'static str,
+    unit: &'static str,
+    value: fn(&Metrics) -> Option<f64>,
+}
+
+const ROWS: &[Row] = &[
+    Row {
+        label: "duration",
+        unit: "s",
+        value: |m| Some(m.duration_s),
+    },
+    Row {
+        label: "initial position error",
+        unit: "mm",
+        value: |m| {
+            m.tracking
+                .as_ref()
+                .map(|t| t.initial_position_error_m * 1e3)
+        },
+    },
+    Row {
+        label: "convergence time",
+        unit: "s",
+        value: |m| m.tracking.as_ref().and_then(|t| t.convergence_time_s),
+    },
+    Row {
+        label: "steady-state RMS position error",
+        unit: "mm",
+        value: |m| {
+            m.tracking
+                .as_ref()
+                .and_then(|t| t.steady_rms_position_m)
+                .map(|x| x * 1e3)
+        },
+    },
+    Row {
+        label: "steady-state max position error",
+        unit: "mm",
+        value: |m| {
+            m.tracking
+                .as_ref()
+                .and_then(|t| t.steady_max_position_m)
+                .map(|x| x * 1e3)
+        },
+    },
+    Row {
+        label: "steady-state RMS orientation error",
+        unit: "mrad",
+        value: |m| {
+            m.tracking
+                .as_ref()
+                .and_then(|t| t.steady_rms_orientation_rad)
+                .map(|x| x * 1e3)
+        },
+    },
+    Row {
+        label: "approach angle to x",
+        unit: "deg",
+        value: |m| m.tracking.as_ref().and_then(|t| t.approach_angle_deg),
+    },
+    Row {
+        label: "VSDC residual RMS (estimate - truth)",
+        unit: "mm",
+        value: |m| {
+            m.tracking
+                .as_ref()
+                .and_then(|t| t.vsdc_residual_rms_m)
+                .map(|x| x * 1e3)
+        },
+    },
+    Row {
+        label: "worst torque excess over limit",
+        unit: "%",
+        value: |m| m.torque.as_ref().map(|t| t.worst_excess_percent),
+    },
+    Row {
+        label: "commands over a torque limit",
+        unit: "%",
+        value: |m| {
+            m.torque
+                .as_ref()
+                .filter(|t| t.commands > 0)
+                .map(|t| 100.0 * t.commands_over_limit as f64 / t.commands as f64)
+        },
+    },
+    Row {
+        label: "worst measured torque excess",
+        unit: "%",
+        value: |m| {
+            m.torque
+                .as_ref()
+                .and_then(|t| t.measured_worst_excess_percent)
+        },
+    },
+    Row {
+        label: "cycle period p50",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.period_p50_us),
+    },
+    Row {
+        label: "cycle period p99",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.period_p99_us),
+    },
+    Row {
+        label: "cycle period max",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.period_max_us),
+    },
+    Row {
+        label: "controller overruns",
+        unit: "",
+        value: |m| m.controller.as_ref().map(|c| c.total_overruns as f64),
+    },
+    Row {
+        label: "cycle compute time max",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.compute_time_max_us),
+    },
+    Row {
+        label: "QP fallbacks",
+        unit: "",
+        value: |m| m.controller.as_ref().map(|c| c.qp_fallbacks as f64),
+    },
+    Row {
+        label: "QP solve time p50",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.qp_solve_p50_us),
+    },
+    Row {
+        label: "QP solve time p99",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.qp_solve_p99_us),
+    },
+    Row {
+        label: "QP solve time max",
+        unit: "us",
+        value: |m| m.controller.as_ref().and_then(|c| c.qp_solve_max_us),
+    },
+    Row {
+        label: "dropped messages (seq gaps)",
+        unit: "",
+        value: |m| Some(m.dropped_messages as f64),
+    },
+    Row {
+        label: "undecodable messages",
+        unit: "",
+        value: |m| Some(m.undecodable_messages as f64),
+    },
+    Row {
+        label: "bridge overruns",
+        unit: "",
+        value: |m| m.bridge_overruns.map(|x| x as f64),
+    },
+    Row {
+        label: "worst bus load",
+        unit: "%",
+        value: |m| m.buses.iter().map(|b| b.load_max * 100.0).reduce(f64::max),
+    },
+];
+
+fn fmt(v: Option<f64>) -> String {
+    match v {
+        None => "-".into(),
+        Some(x) if !x.is_finite() => "-".into(),
+        // Integral to display precision: no decimals (counts, round numbers).
+        Some(x) if ((x * 1e3).round() / 1e3).fract() == 0.0 && x.abs() < 1e9 => format!("{x:.0}"),
+        Some(x) if x.abs() >= 100.0 => format!("{x:.1}"),
+        Some(x) => format!("{x:.3}"),
+    }
+}
+
+fn label(r: &Row) -> String {
+    if r.unit.is_empty() {
+        r.label.to_string()
+    } else {
+        format!("{} [{}]", r.label, r.unit)
+    }
+}
+
+/// The run summary: metric table, then per-channel counts and per-bus figures.
+pub fn markdown(m: &Metrics) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# Run report\n");
+    if let Some(log) = &m.log {
+        let _ = writeln!(s, "Log: `{log}`\n");
+    }
+    let _ = writeln!(
+        s,
+        "Tracking error is `HIL_KVS_REFERENCE.pose_error` (target minus wrist point); converged \
+         once it stays below {:.1} mm; torque excess is `HIL_JOINT_COMMAND.tau_motor` against the \
+         limits {:?} Nm.\n",
+        m.params.convergence_threshold_m * 1e3,
+        m.params.torque_limits
+    );
+    let _ = writeln!(s, "| metric | value |\n|---|---|");
+    for r in ROWS {
+        let _ = writeln!(s, "| {} | {} |", label(r), fmt((r.value)(m)));
+    }
+    if let Some(t) = &m.tracking {
+        let _ = writeln!(
+            s,
+            "\nSteady-state window: {:.2} s to {:.2} s{}.",
+            t.steady_window_s[0],
+            t.steady_window_s[1],
+            if t.convergence_time_s.is_none() {
+                " (did not converge: last quarter of the run)"
+            } else {
+                ""
+            }
+        );
+    }
+    if let Some(t) = &m.torque {
+        let peaks: Vec<String> = t.peak_ratio.iter().map(|r| format!("{r:.2}")).collect();
+        let _ = writeln!(
+            s,
+            "\nPeak |tau| / limit per joint: {}; worst excess on joint {} at {} s.",
+            peaks.join(", "),
+            t.worst_joint.map_or("-".into(), |j| (j + 1).to_string()),
+            fmt(t.worst_time_s)
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n## Channels\n\n| channel | events | rate [Hz] | dropped | out of order | undecodable |\n|---|---|---|---|---|---|"
+    );
+    for (name, c) in &m.channels {
+        let _ = writeln!(
+            s,
+            "| {name} | {} | {:.1} | {} | {} | {} |",
+            c.events, c.rate_hz, c.dropped, c.out_of_order, c.undecodable
+        );
+    }
+    if m.unknown_channel_events > 0 {
+        let _ = writeln!(
+            s,
+            "\nEvents on unknown channels: {}",
+            m.unknown_channel_events
+        );
+    }
+    if !m.buses.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n## CAN buses\n\n| bus | load mean [%] | load max [%] | error frames | tx dropped | worst state |\n|---|---|---|---|---|---|"
+        );
+        for b in &m.buses {
+            let _ = writeln!(
+                s,
+                "| {} | {:.1} | {:.1} | {} | {} | {} |",
+                b.name,
+                b.load_mean * 100.0,
+                b.load_max * 100.0,
+                b.error_frames,
+                b.tx_dropped,
+                b.worst_state
+            );
+        }
+    }
+    s
+}
+
+/// Two runs side by side, with B minus A where both have a value.
+pub fn compare_markdown(a_name: &str, a: &Metrics, b_name: &str, b: &Metrics) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# Run comparison\n\nA: `{a_name}`  \nB: `{b_name}`\n");
+    let _ = writeln!(s, "| metric | A | B | B - A |\n|---|---|---|---|");
+    for r in ROWS {
+        let (va, vb) = ((r.value)(a), (r.value)(b));
+        let d = va.zip(vb).map(|(x, y)| y - x);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} |",
+            label(r),
+            fmt(va),
+            fmt(vb),
+            fmt(d)
+        );
+    }
+    s
+}
