@@ -37,6 +37,30 @@ struct Args {
     /// Start with the drives enabled (session 1) instead of waiting for an ARM operator command.
     #[arg(long)]
     armed: bool,
+    /// Real-time mode: run the loop under SCHED_FIFO at this priority (1-99) with memory locked
+    /// (needs root or CAP_SYS_NICE; without it the loop is an ordinary time-shared thread).
+    #[arg(long)]
+    rt_priority: Option<i32>,
+}
+
+/// SCHED_FIFO and mlockall for the pacing thread.
+fn make_realtime(priority: i32) -> anyhow::Result<()> {
+    let p = libc::sched_param {
+        sched_priority: priority.clamp(1, 99),
+    };
+    // SAFETY: plain syscalls on the calling thread with valid arguments.
+    unsafe {
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
+            anyhow::bail!(
+                "sched_setscheduler(SCHED_FIFO, {priority}): {}",
+                std::io::Error::last_os_error()
+            );
+        }
+        if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) != 0 {
+            anyhow::bail!("mlockall: {}", std::io::Error::last_os_error());
+        }
+    }
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
@@ -59,6 +83,9 @@ fn main() -> anyhow::Result<()> {
         args.mode,
         args.url
     );
+    if let (Mode::Realtime, Some(p)) = (args.mode, args.rt_priority) {
+        make_realtime(p)?;
+    }
     match args.mode {
         Mode::Realtime => realtime(&mut lcm, &mut node, steps)?,
         Mode::Lockstep => lockstep(&mut lcm, &mut node, steps)?,
