@@ -54,7 +54,7 @@ struct Args {
     /// Directory for the drives' trace.
     #[arg(long, default_value = "/tmp")]
     work_dir: PathBuf,
-    /// SCHED_FIFO priority of this process (the drives get one less).
+    /// SCHED_FIFO priority of this process and of the drives.
     #[arg(long)]
     rt_priority: Option<i32>,
 }
@@ -197,10 +197,25 @@ impl Rig {
         Ok(())
     }
 
-    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until`.
+    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until`. One clock read per
+    /// wake-up: under UML every syscall is a ptrace round trip.
     fn run_until_time(&mut self, until: Instant) -> Res<()> {
+        let mut now = clock::now();
+        let mut mask = 0u64;
         loop {
-            let now = clock::now();
+            for b in 0..self.buses.len() {
+                if mask & (1 << b) == 0 {
+                    continue;
+                }
+                loop {
+                    let f = match self.buses[b].can.try_recv() {
+                        Ok(Some(f)) => f,
+                        Ok(None) => break,
+                        Err(e) => return Err(format!("recv on bus {b}: {e}")),
+                    };
+                    self.on_frame(b, now, &f);
+                }
+            }
             if self.cycling && now >= self.next_cycle {
                 self.cycle(now)?;
             }
@@ -219,7 +234,6 @@ impl Rig {
                 self.drain_events(b, now);
             }
             self.flush()?;
-            let now = clock::now();
             if now >= until {
                 return Ok(());
             }
@@ -232,21 +246,11 @@ impl Rig {
                     wake = wake.min(t);
                 }
             }
-            self.poller
+            mask = self
+                .poller
                 .wait(wake.micros_since(now))
                 .map_err(|e| format!("ppoll: {e}"))?;
-            let now = clock::now();
-            for b in 0..self.buses.len() {
-                loop {
-                    let f = match self.buses[b].can.try_recv() {
-                        Ok(Some(f)) => f,
-                        Ok(None) => break,
-                        Err(e) => return Err(format!("recv on bus {b}: {e}")),
-                    };
-                    self.on_frame(b, now, &f);
-                }
-                self.drain_events(b, now);
-            }
+            now = clock::now();
         }
     }
 
@@ -383,7 +387,9 @@ fn spawn_drives(args: &Args, extra: &[String], trace: &Path) -> Res<Child> {
         .stdout(Stdio::inherit())
         .stderr(Stdio::inherit());
     if let Some(p) = args.rt_priority {
-        c.arg("--rt-priority").arg((p - 1).max(1).to_string());
+        // The same priority: under SCHED_FIFO a woken peer of equal priority waits until the
+        // running process blocks, so each side sends its whole batch before the other reads.
+        c.arg("--rt-priority").arg(p.to_string());
     }
     c.spawn()
         .map_err(|e| format!("starting {}: {e}", args.drives_bin.display()))
