@@ -225,3 +225,40 @@ fn unarmed_plant_ignores_commands() {
     assert_eq!(st.tau_commanded, vec![0.0, 0.0]);
     assert_eq!(node.sim().counters().ignored, 1);
 }
+
+#[test]
+fn lockstep_steps_once_per_next_seq_even_for_bad_commands() {
+    let mut lcm = Lcm::memq().unwrap();
+    let mut node = planar_node(&mut lcm);
+    let status = listen::<JointStatus>(&mut lcm, HIL_JOINT_STATUS);
+    let session = node.sim().session_id();
+    let cmd = |seq: i64, tau: Vec<f64>| JointCommand {
+        seq,
+        session_id: session,
+        mode: JointCommand::TORQUE,
+        num_joints: tau.len() as i32,
+        tau_motor: tau,
+        ..Default::default()
+    };
+    // First command of the session sets the sequence; a malformed one still advances time
+    // (with zero torque: nothing good has arrived yet) so a broken controller cannot stall us.
+    lcm.publish(HIL_JOINT_COMMAND, &cmd(10, vec![f64::NAN, 0.0]))
+        .unwrap();
+    assert!(node.lockstep_poll(&mut lcm).unwrap());
+    // Out of sequence: no step.
+    lcm.publish(HIL_JOINT_COMMAND, &cmd(13, vec![1.0, 1.0]))
+        .unwrap();
+    assert!(!node.lockstep_poll(&mut lcm).unwrap());
+    assert_eq!(node.counters().out_of_sequence, 1);
+    lcm.publish(HIL_JOINT_COMMAND, &cmd(11, vec![1.0, 0.5]))
+        .unwrap();
+    assert!(node.lockstep_poll(&mut lcm).unwrap());
+    pump(&mut lcm);
+    let seen: Vec<_> = status.try_iter().collect();
+    assert_eq!(seen.len(), 2);
+    assert_eq!((seen[0].seq, seen[0].command_seq), (1, -1));
+    assert_eq!(seen[0].tau_commanded, vec![0.0, 0.0]);
+    assert_eq!((seen[1].seq, seen[1].command_seq), (2, 11));
+    assert_eq!(seen[1].tau_commanded, vec![1.0, 0.5]);
+    assert_eq!(node.sim().counters().rejected, 1);
+}

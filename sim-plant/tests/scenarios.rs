@@ -62,3 +62,18 @@ fn planar_beacon_is_above_the_psd() {
     assert!(m.valid);
     assert!(m.image_point[0].abs() < 1.0 && m.image_point[1].abs() < 1.0);
 }
+
+#[test]
+fn unknown_camera_link_is_named() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/m16ib_swinging.toml");
+    let mut s = Scenario::load(&path).unwrap();
+    s.camera.link = Some("camera_nowhere".into());
+    let e = Simulation::from_scenario(&s)
+        .err()
+        .expect("must fail")
+        .to_string();
+    assert!(
+        e.contains("camera.link") && e.contains("camera_nowhere"),
+        "{e}"
+    );
+}

@@ -171,7 +171,7 @@ fn realtime(lcm: &mut lcm::Lcm, node: &mut PlantNode, steps: u64) -> anyhow::Res
         }
         node.realtime_tick(lcm)?;
         k += 1;
-        if k % 60_000 == 0 {
+        if k % 60_000 == 0 && k < steps {
             report(&mut lateness.clone(), overruns);
         }
     }

@@ -26,11 +26,11 @@ use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
-use can_linux::{CanLinux, Poller, clock};
-use canopen::Instant;
+use can_linux::{BATCH, CanLinux, Poller, clock};
 use canopen::bus::CanBus;
 use canopen::cia301::{NodeId, SYNC_ID};
 use canopen::drive::{Corruption, DriveConfig, PlantFeedback, VirtualDrive};
+use canopen::{Frame, Instant};
 use clap::Parser;
 use sim_plant::plant::Plant;
 use sim_plant::scenario::{Scenario, ScenarioError};
@@ -430,12 +430,23 @@ fn feed(j: &mut Joint, plant: &Plant) {
     });
 }
 
+/// Sends what the drives queued, one `sendmmsg` per bus.
 fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
-    for j in joints.iter_mut() {
-        while let Some(f) = j.drive.poll_transmit() {
-            if buses[j.bus].send(&f).is_err() {
-                stats.tx_dropped += 1;
+    for (b, bus) in buses.iter_mut().enumerate() {
+        let mut batch = [Frame::error(0, &[]); BATCH];
+        let mut k = 0;
+        for j in joints.iter_mut().filter(|j| j.bus == b) {
+            while let Some(f) = j.drive.poll_transmit() {
+                if k == BATCH {
+                    stats.tx_dropped += (k - bus.send_batch(&batch).unwrap_or(0)) as u64;
+                    k = 0;
+                }
+                batch[k] = f;
+                k += 1;
             }
+        }
+        if k > 0 {
+            stats.tx_dropped += (k - bus.send_batch(&batch[..k]).unwrap_or(0)) as u64;
         }
     }
 }
