@@ -262,3 +262,48 @@ fn lockstep_steps_once_per_next_seq_even_for_bad_commands() {
     assert_eq!(seen[1].tau_commanded, vec![1.0, 0.5]);
     assert_eq!(node.sim().counters().rejected, 1);
 }
+
+#[test]
+fn operator_messages_arm_and_quick_stop() {
+    use lcmtypes::channels::HIL_OPERATOR;
+    use lcmtypes::hil::OperatorCommand;
+    let mut lcm = Lcm::memq().unwrap();
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/planar2dof_beacon.toml");
+    let sim = Simulation::from_scenario(&Scenario::load(&path).unwrap()).unwrap();
+    let mut node = PlantNode::new(&mut lcm, sim).unwrap();
+    let status = listen::<JointStatus>(&mut lcm, HIL_JOINT_STATUS);
+    let op = |command| OperatorCommand {
+        command,
+        source: "test".into(),
+        ..Default::default()
+    };
+    lcm.publish(HIL_OPERATOR, &op(OperatorCommand::ARM))
+        .unwrap();
+    node.realtime_tick(&mut lcm).unwrap();
+    pump(&mut lcm);
+    let st = status.try_iter().last().unwrap();
+    assert_eq!(st.session_id, 1);
+    assert_eq!(st.drive_state, vec![JointStatus::ENABLED; 2]);
+    lcm.publish(HIL_OPERATOR, &op(OperatorCommand::QUICK_STOP))
+        .unwrap();
+    node.realtime_tick(&mut lcm).unwrap();
+    pump(&mut lcm);
+    let st = status.try_iter().last().unwrap();
+    assert_eq!(st.session_id, 0);
+    assert_eq!(st.drive_state, vec![JointStatus::QUICK_STOP; 2]);
+    // Arming needs a fault reset first; the new session has a new id.
+    lcm.publish(HIL_OPERATOR, &op(OperatorCommand::FAULT_RESET))
+        .unwrap();
+    lcm.publish(HIL_OPERATOR, &op(OperatorCommand::ARM))
+        .unwrap();
+    node.realtime_tick(&mut lcm).unwrap();
+    pump(&mut lcm);
+    let st = status.try_iter().last().unwrap();
+    assert_eq!(
+        (st.session_id, st.drive_state[0]),
+        (2, JointStatus::ENABLED)
+    );
+    lcm.publish(HIL_OPERATOR, &op(99)).unwrap();
+    node.realtime_tick(&mut lcm).unwrap();
+    assert_eq!(node.counters().unknown_operator, 1);
+}
