@@ -104,6 +104,8 @@ impl Model {
 pub struct SimplifiedArm {
     model: Model,
     data: Data,
+    /// Scratch for [`SimplifiedArm::refreeze`]: per full-model body, its reduced body and placement.
+    eff: Vec<(Option<usize>, Se3)>,
 }
 
 /// M, C, G of the simplified model, fixed size.
@@ -128,9 +130,68 @@ impl SimplifiedArm {
         }
         let locked: Vec<usize> = (3..n).collect();
         check_len("q_frozen", n - 3, q_frozen.len())?;
-        let model = model.lock_joints(&locked, q_frozen, coords)?;
-        let data = Data::new(&model);
-        Ok(Self { model, data })
+        let reduced = model.lock_joints(&locked, q_frozen, coords)?;
+        let data = Data::new(&reduced);
+        Ok(Self {
+            model: reduced,
+            data,
+            eff: vec![(None, Se3::identity()); n],
+        })
+    }
+
+    /// Moves the frozen J4.. angles to `q_frozen` without allocating, e.g. once per vision
+    /// period at the current wrist angles (which tightens the bound of Fig 11, see the note).
+    /// `full` must be the model this arm was built from.
+    pub fn refreeze(&mut self, full: &Model, q_frozen: &[f64], coords: Coordinates) -> Result<()> {
+        let n = full.nv();
+        if n != self.eff.len() || full.frames.len() != self.model.frames.len() {
+            return Err(Error::Structure(
+                "refreeze: not the model this arm was built from".into(),
+            ));
+        }
+        check_len("q_frozen", n - 3, q_frozen.len())?;
+        if let Some(bad) = q_frozen.iter().position(|q| !q.is_finite()) {
+            return Err(Error::Structure(format!(
+                "lock value for joint {} is not finite",
+                bad + 3
+            )));
+        }
+        for (i, j) in full.joints.iter().enumerate() {
+            let (pb, pp) = match j.parent {
+                Some(p) => self.eff[p],
+                None => (None, Se3::identity()),
+            };
+            if i >= 3 {
+                let q = match coords {
+                    Coordinates::Link => q_frozen[i - 3],
+                    Coordinates::Motor => q_frozen[i - 3] / j.drive.gear_ratio,
+                };
+                let local = crate::data::joint_placement(full, i, q);
+                self.eff[i] = (pb, pp.compose(&local));
+            } else {
+                self.model.joints[i].origin = pp.compose(&j.origin);
+                self.model.joints[i].parent = pb;
+                self.eff[i] = (Some(i), Se3::identity());
+            }
+        }
+        for inertia in &mut self.model.inertias {
+            *inertia = Inertia::zero();
+        }
+        for (i, inertia) in full.inertias.iter().enumerate() {
+            if let (Some(b), p) = self.eff[i] {
+                self.model.inertias[b] = self.model.inertias[b].add(&p.act_inertia(inertia));
+            }
+        }
+        for (dst, src) in self.model.frames.iter_mut().zip(&full.frames) {
+            if let Some(b) = src.body {
+                dst.body = self.eff[b].0;
+                dst.placement = self.eff[b].1.compose(&src.placement);
+            }
+        }
+        for (f, j) in self.model.fast.iter_mut().zip(&self.model.joints) {
+            f.origin_rot_identity = j.origin.rot == Matrix3::identity();
+        }
+        Ok(())
     }
 
     /// The reduced 3-DOF model.

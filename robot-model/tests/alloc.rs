@@ -120,6 +120,7 @@ fn algorithm_calls_do_not_allocate() {
                 .compute(&[q[0], q[1], q[2]], &[qd[0], qd[1], qd[2]], coords)
                 .unwrap();
             sink += d.m[(0, 0)] + d.c[(0, 1)] + d.g[1];
+            simple.refreeze(&model, &q[3..], coords).unwrap();
         }
     });
     assert!(sink.is_finite());

@@ -259,7 +259,9 @@ fn locked_model_matches_full_model_when_locked_joints_rest() {
         let tau = rnea(&model, &mut full, &q, &qd, &qdd, Coordinates::Motor)
             .unwrap()
             .clone();
-        let mut arm = SimplifiedArm::new(&model, &q[3..], Coordinates::Motor).unwrap();
+        // Built once elsewhere and refrozen here must equal built here.
+        let mut arm = SimplifiedArm::new(&model, &[0.1, -0.2, 0.3], Coordinates::Motor).unwrap();
+        arm.refreeze(&model, &q[3..], Coordinates::Motor).unwrap();
         let t3 = arm
             .torque(
                 &[q[0], q[1], q[2]],

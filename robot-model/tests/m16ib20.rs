@@ -114,7 +114,7 @@ fn fig11_errors(refreeze: Option<usize>) -> ([f64; 3], [f64; 3]) {
         if let Some(n) = refreeze
             && step % n == 0
         {
-            simple = SimplifiedArm::new(&model, &q[3..], co).unwrap();
+            simple.refreeze(&model, &q[3..], co).unwrap();
         }
         let (p_tgt, v_tgt, phi) = target(t);
         let p = arm.wrist_point(&q, co).unwrap();
