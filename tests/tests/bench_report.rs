@@ -243,6 +243,10 @@ fn synthetic_log_gives_the_constructed_metrics() {
         "{md}"
     );
     assert!(md.contains("| HIL_JOINT_COMMAND | 3997 |"), "{md}");
+    // HIL_KEEP_RUNS=1 keeps the report to look at, as the harness does with its run dirs.
+    if std::env::var_os("HIL_KEEP_RUNS").is_some() {
+        eprintln!("report kept in {}", dir.keep().display());
+    }
 }
 
 #[test]

@@ -1,3 +1,332 @@
-//! The bench runner: scenario files ([`scenario`]) and the process supervisor.
+//! The bench runner: scenario files ([`scenario`]), the outer bench that prepares a run
+//! directory and an isolated network (this module), and the inner process supervisor
+//! ([`supervise`]) that runs inside it.
+//!
+//! A run is two processes of the `bench` binary. The outer one resolves the scenario and the
+//! binaries, writes `plan.json` into the run directory and starts the inner one
+//! (`bench supervise plan.json`) in a fresh network and PID namespace (sim) or in the vcan
+//! machine of [`crate::vcan`] (hil); the inner one starts and stops the processes and records
+//! `run.lcm`; the outer one then writes the report next to it. The namespace keeps LCM
+//! multicast on an isolated `lo`, so parallel runs and the host network never see each other.
 
 pub mod scenario;
+pub mod supervise;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+use scenario::{BenchScenario, Topology};
+use supervise::{ArmWhen, Outcome, Plan, ProcSpec};
+
+/// The scenario `bench` runs without arguments.
+pub const DEFAULT_SCENARIO: &str = "m16ib_constrained";
+/// File names inside a run directory.
+pub const PLAN_JSON: &str = "plan.json";
+pub const RUN_LOG: &str = "run.lcm";
+
+/// The repository's `scenarios/` directory (where scenario names are looked up).
+pub fn scenarios_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios")
+}
+
+/// A scenario given as a name (`scenarios/<name>.toml`) or a path to a file.
+pub fn resolve_scenario(name_or_file: &str) -> PathBuf {
+    let p = Path::new(name_or_file);
+    if p.extension().is_some_and(|e| e == "toml") || p.components().count() > 1 {
+        p.to_owned()
+    } else {
+        scenarios_dir().join(format!("{name_or_file}.toml"))
+    }
+}
+
+/// Names of the scenarios in `scenarios/`, sorted.
+pub fn list_scenarios() -> Vec<String> {
+    let mut v: Vec<String> = std::fs::read_dir(scenarios_dir())
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let p = e.path();
+            if p.extension()? != "toml" {
+                return None;
+            }
+            Some(p.file_stem()?.to_string_lossy().into_owned())
+        })
+        .collect();
+    v.sort();
+    v
+}
+
+/// `YYYYmmdd-HHMMSS` in UTC of a Unix time, for run directory names.
+pub fn utc_stamp(unix_s: u64) -> String {
+    let days = (unix_s / 86_400) as i64;
+    let secs = unix_s % 86_400;
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        secs / 3600,
+        secs / 60 % 60,
+        secs % 60
+    )
+}
+
+/// What the user asked for.
+#[derive(Debug, Clone)]
+pub struct BenchRequest {
+    pub scenario: PathBuf,
+    pub topology: Option<Topology>,
+    pub duration_s: Option<f64>,
+    pub out: Option<PathBuf>,
+    /// Directory holding controller, sim-plant, hil-bridge, virtual-drives.
+    pub bin_dir: PathBuf,
+    /// Build the binaries with `$CARGO` first (when run through cargo).
+    pub build: bool,
+}
+
+/// The binaries a topology needs: (package, binary).
+pub fn binaries(t: Topology) -> &'static [(&'static str, &'static str)] {
+    match t {
+        Topology::Sim => &[("sim-plant", "sim-plant"), ("controller", "controller")],
+        Topology::Hil => &[
+            ("sim-plant", "virtual-drives"),
+            ("hil-bridge", "hil-bridge"),
+            ("controller", "controller"),
+        ],
+    }
+}
+
+fn need_file(p: &Path, what: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(p.is_file(), "{what} {} does not exist", p.display());
+    Ok(())
+}
+
+/// Builds the topology's binaries with cargo, in the profile `bin_dir` belongs to.
+pub fn build_binaries(t: Topology, bin_dir: &Path) -> anyhow::Result<()> {
+    let cargo = std::env::var_os("CARGO").unwrap_or_else(|| "cargo".into());
+    let mut c = Command::new(cargo);
+    c.arg("build");
+    if bin_dir.file_name().is_some_and(|n| n == "release") {
+        c.arg("--release");
+    }
+    for (pkg, bin) in binaries(t) {
+        c.args(["-p", pkg, "--bin", bin]);
+    }
+    let st = c
+        .status()
+        .map_err(|e| anyhow::anyhow!("running {c:?}: {e}"))?;
+    anyhow::ensure!(
+        st.success(),
+        "building the {} binaries failed: {c:?}",
+        t.name()
+    );
+    Ok(())
+}
+
+/// Resolves the request into a run directory with `plan.json`.
+pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
+    let sc = BenchScenario::load(&req.scenario)?;
+    let topology = req.topology.unwrap_or(sc.topology);
+    let duration_s = req.duration_s.unwrap_or(sc.duration_s);
+    anyhow::ensure!(
+        duration_s.is_finite() && duration_s > 0.0,
+        "--duration must be a positive number of seconds, got {duration_s}"
+    );
+    if req.build {
+        build_binaries(topology, &req.bin_dir)?;
+    }
+    let bin = |name: &str| -> anyhow::Result<PathBuf> {
+        let p = req.bin_dir.join(name);
+        anyhow::ensure!(
+            p.is_file(),
+            "binary {} not found; build it with `cargo build --release -p {} --bin {name}`",
+            p.display(),
+            binaries(topology)
+                .iter()
+                .find(|(_, b)| *b == name)
+                .map_or(name, |(pkg, _)| *pkg)
+        );
+        Ok(p)
+    };
+    need_file(&sc.plant, "plant scenario")?;
+    let controller_cfg = sc
+        .controller
+        .clone()
+        .ok_or_else(|| anyhow::anyhow!("{}: field `controller` is missing", sc.source.display()))?;
+    need_file(&controller_cfg, "controller config")?;
+    let run_dir = match &req.out {
+        Some(d) => d.clone(),
+        None => {
+            let now = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            PathBuf::from("runs").join(format!("{}-{}", utc_stamp(now), sc.name))
+        }
+    };
+    std::fs::create_dir_all(&run_dir)
+        .map_err(|e| anyhow::anyhow!("creating {}: {e}", run_dir.display()))?;
+    let run_dir = std::fs::canonicalize(&run_dir)?;
+    let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_owned());
+    let s = |p: &Path| abs(p).to_string_lossy().into_owned();
+    let url = lcm::DEFAULT_URL.to_string();
+    let controller = ProcSpec {
+        name: "controller".into(),
+        program: bin("controller")?,
+        args: vec![s(&controller_cfg), "--url".into(), url.clone()],
+        after_joint_status: true,
+    };
+    let (procs, arm_when) = match topology {
+        Topology::Sim => (
+            vec![
+                ProcSpec {
+                    name: "sim-plant".into(),
+                    program: bin("sim-plant")?,
+                    args: vec![s(&sc.plant), "--url".into(), url.clone()],
+                    after_joint_status: false,
+                },
+                controller,
+            ],
+            ArmWhen::JointStatus,
+        ),
+        Topology::Hil => {
+            let bridge_cfg = sc.bridge.clone().ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: field `bridge` is needed for the hil topology",
+                    sc.source.display()
+                )
+            })?;
+            need_file(&bridge_cfg, "bridge config")?;
+            (
+                vec![
+                    ProcSpec {
+                        name: "candump".into(),
+                        program: "candump".into(),
+                        args: vec!["-L".into(), "any".into()],
+                        after_joint_status: false,
+                    },
+                    ProcSpec {
+                        name: "virtual-drives".into(),
+                        program: bin("virtual-drives")?,
+                        args: vec![s(&sc.plant), "--ifaces".into(), "vcan0,vcan1".into()],
+                        after_joint_status: false,
+                    },
+                    ProcSpec {
+                        name: "hil-bridge".into(),
+                        program: bin("hil-bridge")?,
+                        args: vec![s(&bridge_cfg), "--url".into(), url.clone()],
+                        after_joint_status: false,
+                    },
+                    controller,
+                ],
+                ArmWhen::DrivesReady,
+            )
+        }
+    };
+    let plan = Plan {
+        scenario: sc.name.clone(),
+        run_dir: run_dir.clone(),
+        log: run_dir.join(RUN_LOG),
+        lcm_url: url,
+        duration_s,
+        startup_timeout_s: 20.0,
+        stop_grace_s: 2.0,
+        arm_when,
+        procs,
+    };
+    let text = serde_json::to_string_pretty(&plan)?;
+    std::fs::write(run_dir.join(PLAN_JSON), text)?;
+    std::fs::copy(&sc.source, run_dir.join("scenario.toml"))?;
+    Ok((sc, plan))
+}
+
+/// Runs the inner supervisor for `plan` in the topology's isolated environment and returns
+/// its outcome. Ctrl-C reaches the inner supervisor, which shuts down in order; this process
+/// only waits for it.
+pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
+    let me = std::env::current_exe()?;
+    let plan_path = plan.run_dir.join(PLAN_JSON);
+    supervise::catch_stop_signals();
+    match topology {
+        Topology::Sim => {
+            let mut c = Command::new("unshare");
+            // --pid --fork --kill-child: the supervisor is PID 1 of a new PID namespace, so
+            // every process of the run dies with it whatever happens.
+            c.args(["--net", "--pid", "--fork", "--kill-child"]);
+            // SAFETY: getuid has no failure mode.
+            if unsafe { libc::getuid() } != 0 {
+                c.arg("--map-root-user");
+            }
+            c.arg("/bin/sh")
+                .arg("-c")
+                .arg(format!(
+                    "{} && exec \"$@\"",
+                    crate::netns::LO_MULTICAST_SETUP
+                ))
+                .arg("sh")
+                .arg(&me)
+                .arg("supervise")
+                .arg(&plan_path);
+            let st = c
+                .status()
+                .map_err(|e| anyhow::anyhow!("starting unshare (util-linux): {e}"))?;
+            if !plan.run_dir.join(supervise::OUTCOME_JSON).is_file() {
+                anyhow::bail!("the bench supervisor ended ({st}) without writing its outcome");
+            }
+        }
+        Topology::Hil => {
+            let opts = crate::vcan::VcanOptions {
+                timeout: Duration::from_secs_f64(plan.duration_s + plan.startup_timeout_s + 60.0),
+                ..Default::default()
+            };
+            let env = crate::vcan::VcanEnv::new(opts)?;
+            println!(
+                "bench: hil topology on the {} vcan backend",
+                env.backend_name()
+            );
+            let out = env.run(
+                &crate::Cmd::new(&me)
+                    .arg("supervise")
+                    .arg(&plan_path)
+                    .current_dir(&plan.run_dir),
+            )?;
+            print!("{}", out.stdout_str());
+            eprint!("{}", out.stderr_str());
+        }
+    }
+    let p = plan.run_dir.join(supervise::OUTCOME_JSON);
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| anyhow::anyhow!("{}: {e} (the supervisor did not finish)", p.display()))?;
+    Ok(serde_json::from_str(&text)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn utc_stamps_match_known_dates() {
+        assert_eq!(utc_stamp(0), "19700101-000000");
+        // 2026-12-13 10:20:30 UTC.
+        assert_eq!(utc_stamp(1_797_157_230), "20261213-102030");
+        // Leap day 2024-02-29 23:59:59 UTC.
+        assert_eq!(utc_stamp(1_709_251_199), "20240229-235959");
+    }
+
+    #[test]
+    fn names_resolve_into_scenarios_and_paths_stay() {
+        assert_eq!(
+            resolve_scenario("m16ib_jacobian"),
+            scenarios_dir().join("m16ib_jacobian.toml")
+        );
+        assert_eq!(resolve_scenario("x/y.toml"), PathBuf::from("x/y.toml"));
+    }
+}

@@ -339,11 +339,11 @@ fn cycle_and_qp(log: &RunLog, file: &Path) -> Result<(), ReportError> {
             .margin(8)
             .x_label_area_size(30)
             .y_label_area_size(60)
-            .build_cartesian_2d(lo..hi, 0.5..top * 2.0)
+            .build_cartesian_2d(lo..hi, (0.5..top * 2.0).log_scale())
             .map_err(&e)?;
         c.configure_mesh()
             .x_desc("period [us]")
-            .y_desc("cycles")
+            .y_desc("cycles (log)")
             .draw()
             .map_err(&e)?;
         c.draw_series(

@@ -1,0 +1,461 @@
+//! The inner supervisor: runs inside the bench's network namespace (sim) or vcan machine (hil),
+//! starts the processes of a [`Plan`], records all LCM traffic, arms, runs, and stops
+//! everything in reverse start order.
+//!
+//! No orphans: each process leads its own process group, so it and whatever it forks get the
+//! stop signal together and SIGKILL after the grace period; the sim topology also runs in a
+//! fresh PID namespace whose processes the kernel kills when the supervisor (its PID 1) exits.
+//! The processes do not see the terminal's Ctrl-C (other process group): the supervisor gets
+//! it and shuts down in order (DISARM first, so the drives are commanded to zero torque).
+
+use std::fs::File;
+use std::io::{IsTerminal, Write};
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use lcm::log::LogWriter;
+use lcmtypes::Message;
+use lcmtypes::channels as ch;
+use lcmtypes::hil::{
+    BridgeStatus, ControllerStatus, DriveStatus, JointStatus, KvsReference, OperatorCommand,
+};
+use serde::{Deserialize, Serialize};
+
+/// When the supervisor sends ARM.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ArmWhen {
+    /// As soon as joint status flows (sim-plant).
+    JointStatus,
+    /// When a bridge status shows every drive booted and fault free (hil-bridge).
+    DrivesReady,
+}
+
+/// One process of a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ProcSpec {
+    /// Name used in messages and for its output file `<run_dir>/<name>.log`.
+    pub name: String,
+    pub program: PathBuf,
+    pub args: Vec<String>,
+    /// Start it only once the plant side publishes joint status (the controller).
+    pub after_joint_status: bool,
+}
+
+/// Everything the inner supervisor needs; written as JSON by the outer bench.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Plan {
+    pub scenario: String,
+    pub run_dir: PathBuf,
+    pub log: PathBuf,
+    pub lcm_url: String,
+    pub duration_s: f64,
+    pub startup_timeout_s: f64,
+    pub stop_grace_s: f64,
+    pub arm_when: ArmWhen,
+    /// In start order; stopped in reverse.
+    pub procs: Vec<ProcSpec>,
+}
+
+/// How the run ended, written to `<run_dir>/outcome.json` for the outer bench.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Outcome {
+    pub ok: bool,
+    pub interrupted: bool,
+    /// What went wrong, naming the process when one died.
+    pub error: Option<String>,
+    pub failed_process: Option<String>,
+    /// Seconds run after arming.
+    pub armed_s: f64,
+    pub events_logged: u64,
+    /// Exit status of each process as it stopped: code, or 128 + signal.
+    pub exits: Vec<(String, i32)>,
+}
+
+pub const OUTCOME_JSON: &str = "outcome.json";
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::SeqCst);
+}
+
+/// Makes SIGINT and SIGTERM set a flag instead of killing the process.
+pub fn catch_stop_signals() {
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// Whether SIGINT or SIGTERM arrived since [`catch_stop_signals`].
+pub fn stop_requested() -> bool {
+    STOP.load(Ordering::SeqCst)
+}
+
+/// What the LCM handler records and the progress line shows.
+struct Recorder {
+    log: LogWriter<std::io::BufWriter<File>>,
+    write_error: Option<String>,
+    events: u64,
+    joint_status: u64,
+    session_id: i64,
+    error_norm_m: Option<f64>,
+    overruns: i64,
+    qp_fallbacks: i64,
+    drives: Vec<DriveStatus>,
+}
+
+fn status_code(s: ExitStatus) -> i32 {
+    use std::os::unix::process::ExitStatusExt;
+    s.code().unwrap_or_else(|| 128 + s.signal().unwrap_or(0))
+}
+
+struct Running {
+    spec: ProcSpec,
+    child: Child,
+}
+
+fn signal_group(child: &Child, sig: libc::c_int) {
+    if let Ok(pid) = libc::pid_t::try_from(child.id()) {
+        // SAFETY: plain syscall; the child leads its own process group (process_group(0)).
+        unsafe {
+            libc::kill(-pid, sig);
+        }
+    }
+}
+
+fn spawn(spec: &ProcSpec, run_dir: &Path) -> Result<Running, String> {
+    let out_path = run_dir.join(format!("{}.log", spec.name));
+    let out = File::create(&out_path).map_err(|e| format!("{}: {e}", out_path.display()))?;
+    let err = out
+        .try_clone()
+        .map_err(|e| format!("{}: {e}", out_path.display()))?;
+    let child = Command::new(&spec.program)
+        .args(&spec.args)
+        .stdin(Stdio::null())
+        .stdout(out)
+        .stderr(err)
+        .process_group(0)
+        .spawn()
+        .map_err(|e| format!("starting {} ({}): {e}", spec.name, spec.program.display()))?;
+    Ok(Running {
+        spec: spec.clone(),
+        child,
+    })
+}
+
+/// Stops processes in reverse start order: SIGINT to the group, SIGKILL after `grace`.
+fn stop_all(procs: &mut Vec<Running>, grace: Duration, exits: &mut Vec<(String, i32)>) {
+    while let Some(mut p) = procs.pop() {
+        let code = match p.child.try_wait() {
+            Ok(Some(s)) => status_code(s),
+            _ => {
+                signal_group(&p.child, libc::SIGINT);
+                let deadline = Instant::now() + grace;
+                loop {
+                    match p.child.try_wait() {
+                        Ok(Some(s)) => break status_code(s),
+                        Ok(None) if Instant::now() < deadline => {
+                            std::thread::sleep(Duration::from_millis(10))
+                        }
+                        _ => {
+                            signal_group(&p.child, libc::SIGKILL);
+                            break p.child.wait().map(status_code).unwrap_or(-1);
+                        }
+                    }
+                }
+            }
+        };
+        // Anything the process left in its group goes too.
+        signal_group(&p.child, libc::SIGKILL);
+        exits.push((p.spec.name.clone(), code));
+    }
+}
+
+fn drives_ready(drives: &[DriveStatus]) -> bool {
+    !drives.is_empty()
+        && drives.iter().all(|d| {
+            matches!(
+                d.cia402_state,
+                DriveStatus::SWITCH_ON_DISABLED
+                    | DriveStatus::READY_TO_SWITCH_ON
+                    | DriveStatus::SWITCHED_ON
+                    | DriveStatus::OPERATION_ENABLED
+            )
+        })
+}
+
+struct Progress {
+    tty: bool,
+    last: Option<Instant>,
+}
+
+impl Progress {
+    fn show(&mut self, elapsed: f64, total: f64, r: &Recorder) {
+        let every = if self.tty { 0.2 } else { 1.0 };
+        if self.last.is_some_and(|t| t.elapsed().as_secs_f64() < every) {
+            return;
+        }
+        self.last = Some(Instant::now());
+        let err = r
+            .error_norm_m
+            .map_or("-".into(), |e| format!("{:.1} mm", e * 1e3));
+        let line = format!(
+            "[{elapsed:6.1} / {total:.1} s] |e_p| {err:>9}  overruns {}  QP fallbacks {}  events {}",
+            r.overruns, r.qp_fallbacks, r.events
+        );
+        let mut out = std::io::stdout().lock();
+        let _ = if self.tty {
+            write!(out, "\r{line}\x1b[K")
+        } else {
+            writeln!(out, "bench: {line}")
+        };
+        let _ = out.flush();
+    }
+
+    fn done(&self) {
+        if self.tty {
+            println!();
+        }
+    }
+}
+
+/// Runs `plan`; never panics on a failing process, returns how it went.
+pub fn run(plan: &Plan) -> Outcome {
+    let mut outcome = Outcome {
+        ok: false,
+        interrupted: false,
+        error: None,
+        failed_process: None,
+        armed_s: 0.0,
+        events_logged: 0,
+        exits: Vec::new(),
+    };
+    let mut procs: Vec<Running> = Vec::new();
+    let result = run_inner(plan, &mut procs, &mut outcome);
+    stop_all(
+        &mut procs,
+        Duration::from_secs_f64(plan.stop_grace_s),
+        &mut outcome.exits,
+    );
+    match result {
+        Ok(()) => outcome.ok = !outcome.interrupted,
+        Err(e) => outcome.error = Some(e),
+    }
+    if outcome.interrupted && outcome.error.is_none() {
+        outcome.error = Some("interrupted (SIGINT/SIGTERM)".into());
+    }
+    outcome
+}
+
+fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Result<(), String> {
+    let log = LogWriter::create(&plan.log).map_err(|e| e.to_string())?;
+    let rec = Arc::new(Mutex::new(Recorder {
+        log,
+        write_error: None,
+        events: 0,
+        joint_status: 0,
+        session_id: 0,
+        error_norm_m: None,
+        overruns: 0,
+        qp_fallbacks: 0,
+        drives: Vec::new(),
+    }));
+    let mut lcm =
+        lcm::Lcm::open(&plan.lcm_url).map_err(|e| format!("opening {}: {e}", plan.lcm_url))?;
+    let r2 = Arc::clone(&rec);
+    let sub = lcm
+        .subscribe_raw(".*", move |recv, data| {
+            let mut r = r2.lock().unwrap_or_else(PoisonError::into_inner);
+            if let Err(e) = r.log.write_event(recv.recv_utime, recv.channel, data)
+                && r.write_error.is_none()
+            {
+                r.write_error = Some(e.to_string());
+            }
+            r.events += 1;
+            match recv.channel {
+                ch::HIL_JOINT_STATUS => {
+                    r.joint_status += 1;
+                    if let Ok(s) = JointStatus::decode(data) {
+                        r.session_id = s.session_id;
+                    }
+                }
+                ch::HIL_KVS_REFERENCE => {
+                    if let Ok(k) = KvsReference::decode(data) {
+                        let e = &k.pose_error;
+                        r.error_norm_m = Some((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt());
+                    }
+                }
+                ch::HIL_CONTROLLER_STATUS => {
+                    if let Ok(s) = ControllerStatus::decode(data) {
+                        r.overruns = s.total_overruns;
+                        r.qp_fallbacks = s.qp_fallbacks;
+                    }
+                }
+                ch::HIL_BRIDGE_STATUS => {
+                    if let Ok(b) = BridgeStatus::decode(data) {
+                        r.drives = b.drives;
+                    }
+                }
+                _ => {}
+            }
+        })
+        .map_err(|e| format!("subscribing to .*: {e}"))?;
+    // Status bursts at start-up must not overflow liblcm's default 30-message queue.
+    lcm.set_queue_capacity(sub, 10_000)
+        .map_err(|e| format!("queue capacity: {e}"))?;
+
+    let lock = || rec.lock().unwrap_or_else(PoisonError::into_inner);
+    let check_children = |procs: &mut Vec<Running>, outcome: &mut Outcome| -> Result<(), String> {
+        for p in procs.iter_mut() {
+            if let Ok(Some(s)) = p.child.try_wait() {
+                outcome.failed_process = Some(p.spec.name.clone());
+                return Err(format!(
+                    "{} exited early with status {} (see {}.log in the run directory)",
+                    p.spec.name,
+                    status_code(s),
+                    p.spec.name
+                ));
+            }
+        }
+        Ok(())
+    };
+    let pump = |lcm: &mut lcm::Lcm| -> Result<(), String> {
+        lcm.handle_timeout(Duration::from_millis(20))
+            .map(|_| ())
+            .map_err(|e| format!("LCM: {e}"))
+    };
+
+    for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
+        procs.push(spawn(spec, &plan.run_dir)?);
+    }
+    let startup = Duration::from_secs_f64(plan.startup_timeout_s);
+    let t_start = Instant::now();
+    while lock().joint_status == 0 {
+        check_children(procs, outcome)?;
+        if stop_requested() {
+            outcome.interrupted = true;
+            return Ok(());
+        }
+        if t_start.elapsed() > startup {
+            return Err(format!(
+                "no HIL_JOINT_STATUS within {:.0} s of starting {}",
+                plan.startup_timeout_s,
+                names(procs)
+            ));
+        }
+        pump(&mut lcm)?;
+    }
+    for spec in plan.procs.iter().filter(|p| p.after_joint_status) {
+        procs.push(spawn(spec, &plan.run_dir)?);
+    }
+    while plan.arm_when == ArmWhen::DrivesReady && !drives_ready(&lock().drives) {
+        check_children(procs, outcome)?;
+        if stop_requested() {
+            outcome.interrupted = true;
+            return Ok(());
+        }
+        if t_start.elapsed() > startup {
+            return Err(format!(
+                "drives not ready to arm within {:.0} s (last HIL_BRIDGE_STATUS drive states: {:?})",
+                plan.startup_timeout_s,
+                lock()
+                    .drives
+                    .iter()
+                    .map(|d| d.cia402_state)
+                    .collect::<Vec<_>>()
+            ));
+        }
+        pump(&mut lcm)?;
+    }
+    // Give the controller a moment to subscribe before arming.
+    let settle = Instant::now();
+    while settle.elapsed() < Duration::from_millis(300) {
+        check_children(procs, outcome)?;
+        pump(&mut lcm)?;
+    }
+    let mut op_seq = 0;
+    let mut operator = |lcm: &mut lcm::Lcm, command: i8| -> Result<(), String> {
+        op_seq += 1;
+        let msg = OperatorCommand {
+            utime: now_us(),
+            seq: op_seq,
+            command,
+            source: "bench".into(),
+        };
+        lcm.publish(ch::HIL_OPERATOR, &msg)
+            .map_err(|e| format!("publishing {}: {e}", ch::HIL_OPERATOR))
+    };
+    operator(&mut lcm, OperatorCommand::ARM)?;
+    let armed = Instant::now();
+    let mut progress = Progress {
+        tty: std::io::stdout().is_terminal(),
+        last: None,
+    };
+    let result = (|| {
+        loop {
+            let elapsed = armed.elapsed().as_secs_f64();
+            if elapsed >= plan.duration_s {
+                return Ok(());
+            }
+            if stop_requested() {
+                outcome.interrupted = true;
+                return Ok(());
+            }
+            check_children(procs, outcome)?;
+            if elapsed > 3.0 && lock().session_id == 0 {
+                return Err("not armed: HIL_JOINT_STATUS session_id still 0 3 s after ARM".into());
+            }
+            if let Some(e) = lock().write_error.clone() {
+                return Err(format!("writing the log: {e}"));
+            }
+            pump(&mut lcm)?;
+            progress.show(elapsed, plan.duration_s, &lock());
+        }
+    })();
+    progress.done();
+    outcome.armed_s = armed.elapsed().as_secs_f64();
+    // Zero torque first, then stop; keep recording while the processes wind down.
+    let _ = operator(&mut lcm, OperatorCommand::DISARM);
+    let wind_down = Instant::now();
+    while wind_down.elapsed() < Duration::from_millis(100) {
+        let _ = pump(&mut lcm);
+    }
+    let mut r = lock();
+    outcome.events_logged = r.events;
+    r.log.flush().map_err(|e| e.to_string())?;
+    result
+}
+
+fn names(procs: &[Running]) -> String {
+    procs
+        .iter()
+        .map(|p| p.spec.name.as_str())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn now_us() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_micros() as i64)
+}
+
+/// Reads a plan written by the outer bench.
+pub fn read_plan(path: &Path) -> Result<Plan, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Writes the outcome next to the log.
+pub fn write_outcome(run_dir: &Path, o: &Outcome) -> Result<PathBuf, String> {
+    let p = run_dir.join(OUTCOME_JSON);
+    let text = serde_json::to_string_pretty(o).map_err(|e| e.to_string())?;
+    std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
+    Ok(p)
+}
