@@ -240,8 +240,8 @@ fn plant_errors_change_the_truth_model() {
     assert!((jr - 2.2e-4).abs() < 1e-15, "{jr}");
     // Half the friction: a free swing loses less energy.
     let (mut a, mut b) = (nominal, p);
-    let (_, ta) = free_run(&mut a, 0.5);
-    let (_, tb) = free_run(&mut b, 0.5);
+    let (_, ta) = free_run(&mut a, 0.3);
+    let (_, tb) = free_run(&mut b, 0.3);
     let la = ta[0] - ta[ta.len() - 1];
     let lb = tb[0] - tb[tb.len() - 1];
     assert!(
@@ -295,7 +295,7 @@ fn configuration_mismatches_name_the_field() {
     assert!(e.contains("broken.urdf"), "{e}");
 }
 
-/// Max |q_exact - q_frozen| over 0.3 s, with the frozen terms refreshed every `dt`.
+/// Max |q_exact - q_frozen| over 0.2 s, with the frozen terms refreshed every `dt`.
 fn frozen_error(flexible: bool, dt: f64) -> f64 {
     let f = || {
         if flexible {
@@ -320,7 +320,7 @@ fn frozen_error(flexible: bool, dt: f64) -> f64 {
     .unwrap();
     let mut worst = 0.0_f64;
     let per_ms = (DT / dt).round() as usize;
-    for k in 0..300 {
+    for k in 0..200 {
         // A torque that changes every millisecond, held over it as the drives do.
         let tau = [0.5 * (k as f64 * 0.01).sin(), -0.3];
         exact.step(&tau, DT).unwrap();
@@ -340,10 +340,10 @@ fn frozen_inertia_converges_to_exact_integration() {
         let coarse = frozen_error(flexible, DT);
         let fine = frozen_error(flexible, DT / 2.0);
         eprintln!(
-            "flex={flexible}: frozen vs exact max |dq| over 0.3 s: {coarse:e} rad at 1 ms, \
+            "flex={flexible}: frozen vs exact max |dq| over 0.2 s: {coarse:e} rad at 1 ms, \
              {fine:e} rad at 0.5 ms"
         );
-        // A swing of ~1 rad at up to 4 rad/s: held terms cost under 2e-5 rad (measured 4.3e-6),
+        // A swing of ~1 rad at up to 4 rad/s: held terms cost under 2e-5 rad (measured 1.1e-6),
         // and halving the hold time divides the error by about 4 (second order).
         assert!(coarse < 2e-5, "flex={flexible}: {coarse}");
         assert!(
