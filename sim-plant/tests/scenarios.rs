@@ -77,3 +77,67 @@ fn unknown_camera_link_is_named() {
         "{e}"
     );
 }
+
+/// The 6-DOF flexible M-16iB under a motor-side PD with gravity feed-forward (what a simple
+/// controller would do in motor rad and Nm) holds its start pose: the motor angles stay on the
+/// setpoint and the links sag only by the gearbox spring deflection G / k.
+#[test]
+fn m16ib_holds_pose_under_motor_side_pd() {
+    use robot_model::{Coordinates, Data, gravity};
+    use sim_plant::sim::{CommandIn, Operator};
+    let mut sim = shipped("m16ib_swinging.toml");
+    sim.operator(Operator::Arm);
+    let session = sim.session_id();
+    let model = sim.plant().model().clone();
+    let mut data = Data::new(&model);
+    let n = model.nv();
+    let q_set: Vec<f64> = sim.plant().outputs().q_motor.clone();
+    let jr: Vec<f64> = model
+        .joints()
+        .iter()
+        .map(|j| j.drive.rotor_inertia)
+        .collect();
+    let mut tau = vec![0.0; n];
+    for k in 0..400 {
+        let out = sim.plant().outputs().clone();
+        let g = gravity(&model, &mut data, &out.q_motor, Coordinates::Motor).unwrap();
+        for i in 0..n {
+            // ~10 rad/s closed-loop bandwidth on roughly twice the rotor inertia.
+            let (kp, kd) = (100.0 * 2.0 * jr[i], 14.0 * 2.0 * jr[i]);
+            tau[i] = g[i] + kp * (q_set[i] - out.q_motor[i]) - kd * out.qd_motor[i];
+        }
+        sim.handle_command(&CommandIn {
+            seq: k,
+            session_id: session,
+            torque_mode: true,
+            tau_motor: &tau,
+        });
+        sim.step();
+    }
+    let out = sim.plant().outputs().clone();
+    let link = sim.plant().link_q().to_vec();
+    // Spring statics: k (theta / N - q) = G_link, so the link sits G_link / k below the motor.
+    let k = [2.0e5, 2.0e5, 1.0e5, 2.0e4, 1.0e4, 5.0e3];
+    let g = gravity(&model, &mut data, &out.q_motor, Coordinates::Motor).unwrap();
+    for i in 0..n {
+        let gear = model.gear_ratio(i);
+        let motor_err = (out.q_motor[i] - q_set[i]) / gear;
+        let link_err = link[i] - q_set[i] / gear;
+        let sag = g[i] * gear / k[i];
+        eprintln!(
+            "J{}: motor {motor_err:.2e} rad, link {link_err:.2e} rad, G/k {sag:.2e} rad",
+            i + 1
+        );
+        assert!(
+            motor_err.abs() < 1e-3,
+            "J{}: motor off by {motor_err}",
+            i + 1
+        );
+        assert!(
+            (link_err - (motor_err - sag)).abs() < 1e-4,
+            "J{}: link {link_err} vs motor {motor_err} - G/k {sag}",
+            i + 1
+        );
+        assert!(!out.saturated[i]);
+    }
+}
