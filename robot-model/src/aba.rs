@@ -19,6 +19,7 @@ pub fn aba<'d>(
     coords: Coordinates,
 ) -> Result<&'d DVector<f64>> {
     let n = model.nv();
+    data.check(model)?;
     check_len("q", n, q.len())?;
     check_len("qd", n, qd.len())?;
     check_len("tau", n, tau.len())?;

@@ -17,6 +17,7 @@ pub fn crba<'d>(
     coords: Coordinates,
 ) -> Result<&'d DMatrix<f64>> {
     let n = model.nv();
+    data.check(model)?;
     check_len("q", n, q.len())?;
     to_link(model, coords, q, &mut data.ql);
     let w = &mut data.w;

@@ -89,6 +89,21 @@ impl Data {
         }
     }
 
+    /// Refuses a workspace built for another model (which would index out of bounds).
+    #[inline]
+    pub(crate) fn check(&self, model: &Model) -> crate::Result<()> {
+        crate::error::check_len(
+            "Data (built for another model?) joints",
+            model.nv(),
+            self.ql.len(),
+        )?;
+        crate::error::check_len(
+            "Data (built for another model?) frames",
+            model.frames.len(),
+            self.o_m_f.len(),
+        )
+    }
+
     /// Placement of frame `f` in the root frame, as of the last [`crate::forward_kinematics`].
     pub fn frame_placement(&self, f: crate::FrameId) -> &Se3 {
         &self.o_m_f[f.0]

@@ -12,6 +12,7 @@ pub fn kinetic_energy(
     qd: &[f64],
     coords: Coordinates,
 ) -> Result<f64> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     check_len("qd", model.nv(), qd.len())?;
     to_link(model, coords, q, &mut data.ql);
@@ -41,6 +42,7 @@ pub fn potential_energy(
     q: &[f64],
     coords: Coordinates,
 ) -> Result<f64> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     to_link(model, coords, q, &mut data.ql);
     body_placements(model, &mut data.w, &data.ql);

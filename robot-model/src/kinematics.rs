@@ -36,6 +36,7 @@ pub fn forward_kinematics(
     q: &[f64],
     coords: Coordinates,
 ) -> Result<()> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     to_link(model, coords, q, &mut data.ql);
     body_placements(model, &mut data.w, &data.ql);
@@ -61,6 +62,7 @@ pub fn frame_jacobian(
     coords: Coordinates,
     out: &mut Matrix6xX<f64>,
 ) -> Result<()> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     check_len("jacobian columns", model.nv(), out.ncols())?;
     check_frame(model, frame)?;
@@ -111,6 +113,7 @@ pub fn frame_jdot_qd(
     reference: ReferenceFrame,
     coords: Coordinates,
 ) -> Result<Vector6<f64>> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     check_len("qd", model.nv(), qd.len())?;
     check_frame(model, frame)?;

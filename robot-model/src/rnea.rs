@@ -80,6 +80,7 @@ pub fn rnea<'d>(
     qdd: &[f64],
     coords: Coordinates,
 ) -> Result<&'d DVector<f64>> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     check_len("qd", model.nv(), qd.len())?;
     check_len("qdd", model.nv(), qdd.len())?;
@@ -108,6 +109,7 @@ pub fn nonlinear_effects<'d>(
     qd: &[f64],
     coords: Coordinates,
 ) -> Result<&'d DVector<f64>> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     check_len("qd", model.nv(), qd.len())?;
     to_link(model, coords, q, &mut data.ql);
@@ -133,6 +135,7 @@ pub fn gravity<'d>(
     q: &[f64],
     coords: Coordinates,
 ) -> Result<&'d DVector<f64>> {
+    data.check(model)?;
     check_len("q", model.nv(), q.len())?;
     to_link(model, coords, q, &mut data.ql);
     joint_placements(model, &mut data.w, &data.ql);
@@ -164,6 +167,7 @@ pub fn coriolis_matrix<'d>(
     coords: Coordinates,
 ) -> Result<&'d DMatrix<f64>> {
     let n = model.nv();
+    data.check(model)?;
     check_len("q", n, q.len())?;
     check_len("qd", n, qd.len())?;
     to_link(model, coords, q, &mut data.ql);

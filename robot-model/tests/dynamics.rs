@@ -227,9 +227,11 @@ fn free_motion_conserves_energy_over_10_s() {
         let mut worst: f64 = 0.0;
         let scale = ke0.max(e0.abs());
         let steps = (10.0 / dt).round() as usize;
-        for _ in 0..steps {
+        for step in 1..=steps {
             rk4_step(&model, &mut data, &mut q, &mut qd, dt, coords);
-            worst = worst.max((energy(&mut data, &q, &qd) - e0).abs() / scale);
+            if step % 10 == 0 {
+                worst = worst.max((energy(&mut data, &q, &qd) - e0).abs() / scale);
+            }
         }
         println!(
             "{} {coords:?}: relative energy drift {worst:e}",

@@ -169,6 +169,19 @@ fn wrong_lengths_are_errors_not_panics() {
         .is_err()
     );
     assert!(crba(&m, &mut d, &[], Coordinates::Link).is_err());
+    // A workspace built for another model is refused, not indexed out of bounds.
+    let big = m16();
+    let e = rnea(
+        &big,
+        &mut d,
+        &[0.0; 6],
+        &[0.0; 6],
+        &[0.0; 6],
+        Coordinates::Link,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("another model"), "{e}");
+    assert!(forward_kinematics(&big, &mut d, &[0.0; 6], Coordinates::Link).is_err());
     let mut j = nalgebra::Matrix6xX::zeros(3);
     let f = m.frame_id("tip").unwrap();
     assert!(

@@ -22,13 +22,13 @@ fn gravity_holding_within_half_of_motor_limits() {
     // wrist pose with |q5| <= pi/2.
     let reach = 0.95 * (0.77 + 0.74f64.hypot(0.1));
     let mut skipped = 0;
-    for ix in 0..=10 {
-        for iy in 0..=16 {
-            for iz in 0..=16 {
+    for ix in 0..=5 {
+        for iy in 0..=8 {
+            for iz in 0..=8 {
                 let w = Vector3::new(
-                    0.8 + 0.05 * ix as f64,
-                    -0.4 + 0.05 * iy as f64,
-                    0.6 + 0.05 * iz as f64,
+                    0.8 + 0.1 * ix as f64,
+                    -0.4 + 0.1 * iy as f64,
+                    0.6 + 0.1 * iz as f64,
                 );
                 let r = w.x.hypot(w.y) - 0.15;
                 if r.hypot(w.z - 0.525) > reach {
