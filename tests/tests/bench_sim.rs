@@ -165,3 +165,49 @@ fn a_dying_process_is_named_and_fails_the_bench() {
     let needle = root.path().to_string_lossy().into_owned();
     assert_eq!(processes_mentioning(&needle), Vec::<String>::new());
 }
+
+#[test]
+fn sigint_stops_the_run_in_order_and_still_reports() {
+    let root = tempfile::tempdir().unwrap();
+    let bins = bin_dir(root.path(), "exec sleep 600");
+    let sc = scenario(root.path(), 60.0);
+    let run = root.path().join("run");
+    let mut child = Command::new(BENCH)
+        .current_dir(root.path())
+        .arg("--scenario")
+        .arg(&sc)
+        .arg("--bins")
+        .arg(&bins)
+        .arg("--out")
+        .arg(&run)
+        .arg("--no-build")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the run to be armed and recording (the log grows past a few kB), at most 60 s.
+    let log = run.join("run.lcm");
+    let t0 = std::time::Instant::now();
+    while std::fs::metadata(&log).map_or(0, |m| m.len()) < 50_000 {
+        assert!(
+            t0.elapsed().as_secs() < 60,
+            "the run never started recording"
+        );
+        assert!(child.try_wait().unwrap().is_none(), "bench ended early");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // SAFETY: plain syscall to the child we spawned.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGINT);
+    }
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(130), "{err}");
+    assert!(err.contains("interrupted"), "{err}");
+    let rec = RunLog::open(&log).unwrap();
+    let ops: Vec<i8> = rec.operator.iter().map(|(_, o)| o.command).collect();
+    assert_eq!(ops, [OperatorCommand::ARM, OperatorCommand::DISARM]);
+    assert!(run.join("summary.md").is_file());
+    let needle = root.path().to_string_lossy().into_owned();
+    assert_eq!(processes_mentioning(&needle), Vec::<String>::new());
+}

@@ -12,6 +12,7 @@
 pub mod scenario;
 pub mod supervise;
 
+use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
@@ -275,9 +276,28 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
                 .arg(&me)
                 .arg("supervise")
                 .arg(&plan_path);
-            let st = c
-                .status()
+            // Own process group: a Ctrl-C reaches only this process, which forwards one SIGINT
+            // to the group (unshare ignores it, the supervisor shuts down in order).
+            c.process_group(0);
+            let mut child = c
+                .spawn()
                 .map_err(|e| anyhow::anyhow!("starting unshare (util-linux): {e}"))?;
+            let mut forwarded = false;
+            let st = loop {
+                if let Some(st) = child.try_wait()? {
+                    break st;
+                }
+                if supervise::stop_requested() && !forwarded {
+                    forwarded = true;
+                    if let Ok(pid) = libc::pid_t::try_from(child.id()) {
+                        // SAFETY: plain syscall to the process group we created.
+                        unsafe {
+                            libc::kill(-pid, libc::SIGINT);
+                        }
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(20));
+            };
             if !plan.run_dir.join(supervise::OUTCOME_JSON).is_file() {
                 anyhow::bail!("the bench supervisor ended ({st}) without writing its outcome");
             }

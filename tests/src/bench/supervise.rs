@@ -326,9 +326,12 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         Ok(())
     };
     let pump = |lcm: &mut lcm::Lcm| -> Result<(), String> {
-        lcm.handle_timeout(Duration::from_millis(20))
-            .map(|_| ())
-            .map_err(|e| format!("LCM: {e}"))
+        match lcm.handle_timeout(Duration::from_millis(20)) {
+            Ok(_) => Ok(()),
+            // A signal interrupts the wait (EINTR); the loop sees the stop flag next.
+            Err(_) if stop_requested() => Ok(()),
+            Err(e) => Err(format!("LCM: {e}")),
+        }
     };
 
     for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
