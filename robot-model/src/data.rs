@@ -105,6 +105,7 @@ impl Data {
     }
 
     /// Placement of frame `f` in the root frame, as of the last [`crate::forward_kinematics`].
+    /// `f` must come from the model this workspace was built for.
     pub fn frame_placement(&self, f: crate::FrameId) -> &Se3 {
         &self.o_m_f[f.0]
     }

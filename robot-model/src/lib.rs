@@ -9,6 +9,10 @@
 //! on the diagonal of M); `Link` is the URDF joint angle with rigid links only (no rotor inertia),
 //! for a flexible-joint plant that integrates rotors separately.
 //!
+//! The paper's tailored pieces: [`AnthropomorphicArm`] (section II.B: wrist point W, its 3x3
+//! Jacobian, arm and wrist inverse kinematics) and [`SimplifiedArm`] (section III.B: J1-J3
+//! M, C, G with J4-J6 frozen). Measured bounds and benchmarks: `robot-model/README.md`.
+//!
 //! ```
 //! use robot_model::{Coordinates, Data, Model, ReferenceFrame, crba, rnea, frame_jacobian};
 //! let model = Model::from_robot_dir(robot_model::robot_dir("m16ib20")).unwrap();

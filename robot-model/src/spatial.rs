@@ -103,6 +103,20 @@ impl Se3 {
         }
     }
 
+    /// As a nalgebra isometry (quaternion rotation), for code that works with those.
+    pub fn to_isometry(&self) -> nalgebra::Isometry3<f64> {
+        let rot = nalgebra::UnitQuaternion::from_matrix(&self.rot);
+        nalgebra::Isometry3::from_parts(self.trans.into(), rot)
+    }
+
+    /// From a nalgebra isometry.
+    pub fn from_isometry(iso: &nalgebra::Isometry3<f64>) -> Self {
+        Self {
+            rot: iso.rotation.to_rotation_matrix().into_inner(),
+            trans: iso.translation.vector,
+        }
+    }
+
     /// Rotation about a unit `axis` by `angle`.
     pub fn rotation(axis: &Vector3<f64>, angle: f64) -> Matrix3<f64> {
         Rotation3::from_axis_angle(&Unit::new_unchecked(*axis), angle).into_inner()
@@ -418,6 +432,20 @@ mod tests {
         assert!((direct.a - blocks.a).norm() < 1e-12);
         assert!((direct.b - blocks.b).norm() < 1e-12);
         assert!((direct.c - blocks.c).norm() < 1e-12);
+    }
+
+    #[test]
+    fn isometry_round_trip() {
+        let x = sample_se3();
+        let back = Se3::from_isometry(&x.to_isometry());
+        assert!((back.rot - x.rot).norm() < 1e-12 && (back.trans - x.trans).norm() < 1e-15);
+        let p = Vector3::new(0.3, 0.2, -0.1);
+        assert!(
+            (x.to_isometry() * nalgebra::Point3::from(p)
+                - nalgebra::Point3::from(x.transform_point(&p)))
+            .norm()
+                < 1e-12
+        );
     }
 
     #[test]
