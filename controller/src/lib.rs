@@ -6,6 +6,7 @@
 //!   QP of eq 10-13 with its worker thread and fallbacks);
 //! - [`rdc`]: robot dynamics compensation (computed torque by RNEA plus boundary-layer robust
 //!   term, or PID), clamped to the motor limits;
+//! - [`core`]: the [`core::Controller`] that wires them at 1 kHz;
 //! - [`filters`]: the boundary layer that replaces `sign()` and the dynamic-surface filter.
 //!
 //! Architecture invariant: nothing in this library does IO, reads a clock, or depends on
@@ -14,6 +15,7 @@
 // Per-joint index loops mirror the per-joint equations of the paper across several arrays.
 #![allow(clippy::needless_range_loop)]
 
+pub mod core;
 pub mod filters;
 pub mod kvs;
 pub mod rdc;

@@ -1,0 +1,118 @@
+//! No heap allocation in the 1 kHz step: a counting global allocator over thousands of cycles.
+//! Only allocations made by the control thread count (the QP worker thread may allocate; it is
+//! not the 1 kHz loop).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use controller::core::{Controller, ControllerConfig, ControllerInputs, ControllerOutputs, KvsLaw};
+use controller::rdc::RdcConfig;
+use controller::vsdc::CameraMeasurement;
+use nalgebra::Vector3;
+
+struct Counting;
+
+thread_local! {
+    static COUNT_HERE: Cell<bool> = const { Cell::new(false) };
+    // Per thread, so tests running in parallel do not see each other's allocations.
+    static ALLOCS: Cell<u64> = const { Cell::new(0) };
+}
+
+fn bump() {
+    if COUNT_HERE.with(|c| c.get()) {
+        ALLOCS.with(|a| a.set(a.get() + 1));
+    }
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        bump();
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        bump();
+        // SAFETY: forwarded unchanged to the system allocator.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Run `cycles` steps of a controller holding still in front of a fixed target seen at 30 Hz;
+/// returns the allocations made by this thread during the steps (after a warm-up second).
+fn count(cfg: ControllerConfig, cycles: i64) -> u64 {
+    let model = robot_model::Model::from_robot_dir(robot_model::robot_dir("m16ib20")).unwrap();
+    let mut q = [0.0; 6];
+    model
+        .link_to_motor(&[0.0, 0.2, -0.1, 0.0, -0.6, 0.0], &mut q)
+        .unwrap();
+    let mut ctl = Controller::new(model, cfg).unwrap();
+    let mut out = ControllerOutputs::default();
+    let mut run = |from: i64, to: i64, ctl: &mut Controller| {
+        for k in from..to {
+            let measurement = (k % 33 == 0 && k >= 33).then(|| CameraMeasurement {
+                capture_us: (k - 33) * 1000,
+                valid: k % 330 != 0, // some invalid frames too
+                position: Vector3::new(0.05, -0.02, 0.4),
+                orientation: None,
+                position_sigma: 0.001,
+            });
+            let inp = ControllerInputs {
+                q,
+                qd: [0.0; 6],
+                measurement,
+            };
+            ctl.step(k * 1000, &inp, &mut out);
+            // Pretend perfect tracking so the loop exercises the moving-reference paths.
+            q = out.reference.q_d;
+            if ctl.config().threaded_qp && measurement.is_some() {
+                // Let the worker answer, outside the counted step.
+                let counting = COUNT_HERE.with(|c| c.replace(false));
+                std::thread::sleep(std::time::Duration::from_millis(2));
+                COUNT_HERE.with(|c| c.set(counting));
+            }
+        }
+    };
+    run(0, 1000, &mut ctl);
+    ALLOCS.with(|a| a.set(0));
+    COUNT_HERE.with(|c| c.set(true));
+    run(1000, 1000 + cycles, &mut ctl);
+    COUNT_HERE.with(|c| c.set(false));
+    ALLOCS.with(|a| a.get())
+}
+
+fn rdc() -> RdcConfig {
+    RdcConfig::robust(6, 200.0, 1.0, 20.0)
+}
+
+#[test]
+fn jacobian_controller_step_does_not_allocate() {
+    let n = count(ControllerConfig::with_rdc(rdc()), 5000);
+    assert_eq!(n, 0, "{n} allocations in 5000 cycles");
+}
+
+#[test]
+fn optimal_controller_step_with_worker_does_not_allocate() {
+    let mut cfg = ControllerConfig::with_rdc(rdc());
+    cfg.kvs_law = KvsLaw::Optimal;
+    cfg.threaded_qp = true;
+    let n = count(cfg, 5000);
+    assert_eq!(n, 0, "{n} allocations in 5000 cycles");
+}
+
+#[test]
+fn counter_sees_allocations() {
+    // The harness itself must be able to fail.
+    COUNT_HERE.with(|c| c.set(true));
+    ALLOCS.with(|a| a.set(0));
+    let v: Vec<u8> = Vec::with_capacity(std::hint::black_box(64));
+    COUNT_HERE.with(|c| c.set(false));
+    assert_eq!(v.capacity(), 64);
+    assert!(ALLOCS.with(|a| a.get()) >= 1);
+}
