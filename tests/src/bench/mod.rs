@@ -146,7 +146,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         build_binaries(topology, &req.bin_dir)?;
     }
     let bin = |name: &str| -> anyhow::Result<PathBuf> {
-        let p = req.bin_dir.join(name);
+        let p = std::path::absolute(req.bin_dir.join(name))?;
         anyhow::ensure!(
             p.is_file(),
             "binary {} not found; build it with `cargo build --release -p {} --bin {name}`",
@@ -178,11 +178,12 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     let run_dir = std::fs::canonicalize(&run_dir)?;
     let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_owned());
     let s = |p: &Path| abs(p).to_string_lossy().into_owned();
+    // Every process uses its default LCM URL (lcm::DEFAULT_URL, udpm on the isolated lo).
     let url = lcm::DEFAULT_URL.to_string();
     let controller = ProcSpec {
         name: "controller".into(),
         program: bin("controller")?,
-        args: vec![s(&controller_cfg), "--url".into(), url.clone()],
+        args: vec![s(&controller_cfg)],
         after_joint_status: true,
     };
     let (procs, arm_when) = match topology {
@@ -191,7 +192,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                 ProcSpec {
                     name: "sim-plant".into(),
                     program: bin("sim-plant")?,
-                    args: vec![s(&sc.plant), "--url".into(), url.clone()],
+                    args: vec![s(&sc.plant)],
                     after_joint_status: false,
                 },
                 controller,
@@ -217,13 +218,21 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                     ProcSpec {
                         name: "virtual-drives".into(),
                         program: bin("virtual-drives")?,
-                        args: vec![s(&sc.plant), "--ifaces".into(), "vcan0,vcan1".into()],
+                        // The UML guest's 1 kHz timing has multi-millisecond tails; the
+                        // drives' default SYNC-loss limit of 3 cycles trips on them at boot.
+                        args: vec![
+                            s(&sc.plant),
+                            "--ifaces".into(),
+                            "vcan0,vcan1".into(),
+                            "--sync-loss-cycles".into(),
+                            "20".into(),
+                        ],
                         after_joint_status: false,
                     },
                     ProcSpec {
                         name: "hil-bridge".into(),
                         program: bin("hil-bridge")?,
-                        args: vec![s(&bridge_cfg), "--url".into(), url.clone()],
+                        args: vec![s(&bridge_cfg)],
                         after_joint_status: false,
                     },
                     controller,

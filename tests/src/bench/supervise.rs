@@ -190,6 +190,14 @@ fn drives_ready(drives: &[DriveStatus]) -> bool {
         })
 }
 
+/// A drive the bridge has quick-stopped or that reports a fault: the run cannot go on.
+fn drive_faulted(d: &DriveStatus) -> bool {
+    matches!(
+        d.cia402_state,
+        DriveStatus::QUICK_STOP_ACTIVE | DriveStatus::FAULT_REACTION_ACTIVE | DriveStatus::FAULT
+    )
+}
+
 struct Progress {
     tty: bool,
     last: Option<Instant>,
@@ -413,6 +421,16 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             check_children(procs, outcome)?;
             if elapsed > 3.0 && lock().session_id == 0 {
                 return Err("not armed: HIL_JOINT_STATUS session_id still 0 3 s after ARM".into());
+            }
+            if plan.arm_when == ArmWhen::DrivesReady
+                && let Some(d) = lock().drives.iter().find(|d| drive_faulted(d))
+            {
+                outcome.failed_process = Some("hil-bridge".into());
+                return Err(format!(
+                    "hil-bridge reports drive node {} (joint {}) in CiA 402 state {} with error \
+                     code {:#06x} (see hil-bridge.log)",
+                    d.node_id, d.joint, d.cia402_state, d.error_code
+                ));
             }
             if let Some(e) = lock().write_error.clone() {
                 return Err(format!("writing the log: {e}"));

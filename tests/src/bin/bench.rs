@@ -56,6 +56,48 @@ enum Cmd {
     /// Internal: the process supervisor the bench starts inside the isolated network.
     #[command(hide = true)]
     Supervise { plan: PathBuf },
+    /// Test stand-in for the controller: answers every joint status with a zero-torque
+    /// command carrying its session and the next seq, so a plant or bridge stays armed.
+    #[command(hide = true)]
+    StandinController {
+        /// Ignored (the bench passes the controller config).
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        rest: Vec<String>,
+    },
+}
+
+fn standin_controller() -> anyhow::Result<()> {
+    use lcmtypes::channels as ch;
+    use lcmtypes::hil::{JointCommand, JointStatus};
+    use std::sync::{Arc, Mutex, PoisonError};
+    supervise::catch_stop_signals();
+    let mut lcm = lcm::Lcm::open_default()?;
+    let latest: Arc<Mutex<Option<JointStatus>>> = Arc::default();
+    let l2 = Arc::clone(&latest);
+    lcm.subscribe(ch::HIL_JOINT_STATUS, move |_, s: JointStatus| {
+        *l2.lock().unwrap_or_else(PoisonError::into_inner) = Some(s);
+    })?;
+    let mut cmd = JointCommand::default();
+    while !supervise::stop_requested() {
+        if lcm
+            .handle_timeout(std::time::Duration::from_millis(10))
+            .is_err()
+        {
+            continue;
+        }
+        let Some(s) = latest.lock().unwrap_or_else(PoisonError::into_inner).take() else {
+            continue;
+        };
+        cmd.utime = s.utime;
+        cmd.seq += 1;
+        cmd.session_id = s.session_id;
+        cmd.mode = JointCommand::TORQUE;
+        cmd.num_joints = s.num_joints;
+        cmd.tau_motor.clear();
+        cmd.tau_motor.resize(s.q_motor.len(), 0.0);
+        lcm.publish(ch::HIL_JOINT_COMMAND, &cmd)?;
+    }
+    Ok(())
 }
 
 fn supervise_main(plan: &std::path::Path) -> ExitCode {
@@ -81,8 +123,18 @@ fn supervise_main(plan: &std::path::Path) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    if let Some(Cmd::Supervise { plan }) = &cli.cmd {
-        return supervise_main(plan);
+    match &cli.cmd {
+        Some(Cmd::Supervise { plan }) => return supervise_main(plan),
+        Some(Cmd::StandinController { .. }) => {
+            return match standin_controller() {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("bench standin-controller: {e:#}");
+                    ExitCode::FAILURE
+                }
+            };
+        }
+        None => {}
     }
     match run(&cli) {
         Ok(code) => code,
