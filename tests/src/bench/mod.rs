@@ -142,9 +142,6 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         duration_s.is_finite() && duration_s > 0.0,
         "--duration must be a positive number of seconds, got {duration_s}"
     );
-    if req.build {
-        build_binaries(topology, &req.bin_dir)?;
-    }
     let bin = |name: &str| -> anyhow::Result<PathBuf> {
         let p = std::path::absolute(req.bin_dir.join(name))?;
         anyhow::ensure!(
@@ -164,6 +161,12 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         .clone()
         .ok_or_else(|| anyhow::anyhow!("{}: field `controller` is missing", sc.source.display()))?;
     need_file(&controller_cfg, "controller config")?;
+    if let (Topology::Hil, Some(b)) = (topology, &sc.bridge) {
+        need_file(b, "bridge config")?;
+    }
+    if req.build {
+        build_binaries(topology, &req.bin_dir)?;
+    }
     let run_dir = match &req.out {
         Some(d) => d.clone(),
         None => {
