@@ -351,3 +351,36 @@ fn scenario_errors_name_file_and_field() {
     assert_eq!(s.plant, Path::new("/nowhere/../p.toml"));
     assert_eq!(s.name, "s");
 }
+
+#[test]
+fn empty_and_garbage_logs_still_give_a_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let empty = dir.path().join("empty.lcm");
+    std::fs::write(&empty, b"").unwrap();
+    let r = report::write_report(&empty, &dir.path().join("e"), &params()).unwrap();
+    assert_eq!(r.metrics.duration_s, 0.0);
+    assert!(r.metrics.tracking.is_none() && r.metrics.torque.is_none());
+    assert!(
+        r.markdown.contains("| convergence time [s] | - |"),
+        "{}",
+        r.markdown
+    );
+
+    // Every known channel with a payload that decodes as nothing, plus NaN pose errors.
+    let g = dir.path().join("garbage.lcm");
+    let mut w = LogWriter::create(&g).unwrap();
+    for (i, (c, _)) in ch::ALL.iter().enumerate() {
+        w.write_event(T0 + i as i64, c, &[0xff; 7]).unwrap();
+    }
+    let nan = KvsReference {
+        pose_error: [f64::NAN; 6],
+        ..Default::default()
+    };
+    w.write_message(T0 + 100, ch::HIL_KVS_REFERENCE, &nan)
+        .unwrap();
+    w.flush().unwrap();
+    let r = report::write_report(&g, &dir.path().join("g"), &params()).unwrap();
+    assert_eq!(r.metrics.undecodable_messages, ch::ALL.len() as u64);
+    assert!(r.metrics.tracking.is_none(), "{:?}", r.metrics.tracking);
+    assert!(dir.path().join("g/error_norm.png").is_file());
+}
