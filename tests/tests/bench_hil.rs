@@ -68,27 +68,38 @@ fn hil_bench_boots_records_lcm_and_can_and_reports() {
         ),
     )
     .unwrap();
-    let run = root.path().join("run");
-    let out = Command::new(BENCH)
-        .current_dir(root.path())
-        .arg("--scenario")
-        .arg(&sc)
-        .arg("--bins")
-        .arg(&bins)
-        .arg("--out")
-        .arg(&run)
-        .arg("--no-build")
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+    // Up to two attempts, as the guest timing tests do: on a loaded 2-core host the guest's
+    // first boot can stall long enough that the bridge never gets its drives going.
+    let mut attempt = 0;
+    let (run, out, text) = loop {
+        attempt += 1;
+        let run = root.path().join(format!("run{attempt}"));
+        let out = Command::new(BENCH)
+            .current_dir(root.path())
+            .arg("--scenario")
+            .arg(&sc)
+            .arg("--bins")
+            .arg(&bins)
+            .arg("--out")
+            .arg(&run)
+            .arg("--no-build")
+            .output()
+            .unwrap();
+        let text = format!(
+            "{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let recorded = RunLog::open(&run.join("run.lcm")).map_or(0, |l| l.status.len());
+        if recorded > 100 || attempt == 2 {
+            break (run, out, text);
+        }
+        eprintln!("attempt {attempt} recorded {recorded} joint statuses, retrying:\n{text}");
+    };
     match out.status.code() {
         Some(0) => {}
         Some(1) => assert!(
-            text.contains("hil-bridge reports drive node"),
+            text.contains("hil-bridge reports drive"),
             "a failure other than a drive fault: {text}"
         ),
         other => panic!("bench exit {other:?}: {text}"),

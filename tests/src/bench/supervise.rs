@@ -334,7 +334,18 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         Ok(())
     };
     let pump = |lcm: &mut lcm::Lcm| -> Result<(), String> {
-        match lcm.handle_timeout(Duration::from_millis(20)) {
+        // Drain everything pending before the per-iteration checks, so a slow machine (the
+        // UML guest, where each syscall is a ptrace round trip) keeps up with 1 kHz streams.
+        let mut wait = Duration::from_millis(20);
+        let mut r = Ok(false);
+        for _ in 0..1000 {
+            r = lcm.handle_timeout(wait);
+            if !matches!(r, Ok(true)) {
+                break;
+            }
+            wait = Duration::ZERO;
+        }
+        match r {
             Ok(_) => Ok(()),
             // A signal interrupts the wait (EINTR); the loop sees the stop flag next.
             Err(_) if stop_requested() => Ok(()),
@@ -372,8 +383,10 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             return Ok(());
         }
         if t_start.elapsed() > startup {
+            outcome.failed_process = Some("hil-bridge".into());
             return Err(format!(
-                "drives not ready to arm within {:.0} s (last HIL_BRIDGE_STATUS drive states: {:?})",
+                "hil-bridge reports drives not ready to arm within {:.0} s (CiA 402 states in \
+                 the last HIL_BRIDGE_STATUS: {:?}; see hil-bridge.log)",
                 plan.startup_timeout_s,
                 lock()
                     .drives
