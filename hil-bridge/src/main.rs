@@ -18,6 +18,7 @@ use anyhow::{Context, bail};
 use can_linux::{CanLinux, Poller, clock};
 use canopen::Instant;
 use canopen::bus::{BusError, CanBus};
+use canopen::master::MasterEvent;
 use clap::Parser;
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use hil_bridge::bridge::{BridgeStatus, DriveSummary, JointStatus};
@@ -337,6 +338,13 @@ fn run(args: Args) -> anyhow::Result<()> {
             r
         })?;
 
+    // The LCM thread is on the 1 kHz path too (commands in, statuses out): below the cycle
+    // thread, above best-effort work, so a busy machine cannot starve it.
+    if args.rt_priority > 1 {
+        if let Err(e) = clock::set_realtime(args.rt_priority - 1) {
+            warn!("LCM thread: SCHED_FIFO not permitted ({e})");
+        }
+    }
     let mut out = hil::JointStatus::default();
     let mut core = JointStatus::default();
     let mut poller = Poller::from_fds(&[lcm.fileno(), wake]);
@@ -397,6 +405,10 @@ fn log_event(e: &Event) {
             warn!(joint, requested_nm, "command clamped to max_torque_nm")
         }
         Event::CommandStale { age_us } => warn!(age_us, "command stream stale: zero torque"),
+        Event::Drive {
+            bus,
+            event: event @ MasterEvent::ConfigFailed { .. },
+        } => error!(bus, ?event, "drive configuration failed"),
         Event::Drive { bus, event } => info!(bus, ?event, "drive"),
         other => info!(?other, "bridge"),
     }
@@ -418,9 +430,12 @@ struct CycleOpts {
     shutdown_cycles: u32,
 }
 
-fn service(bridge: &mut Bridge, buses: &mut [CanLinux]) {
-    let now = clock::now();
+/// Reads the buses whose bit is set in `ready` (the poller's mask), runs due timeouts, sends.
+fn service(bridge: &mut Bridge, buses: &mut [CanLinux], ready: u64, now: Instant) {
     for (i, b) in buses.iter_mut().enumerate() {
+        if ready & (1 << i) == 0 {
+            continue;
+        }
         loop {
             match b.try_recv() {
                 Ok(Some(f)) => bridge.handle_frame(now, i, &f),
@@ -448,6 +463,13 @@ fn flush(bridge: &mut Bridge, buses: &mut [CanLinux], now: Instant) {
             Err(_) => {}
         }
     }
+}
+
+/// Wakes the LCM thread (eventfd counter +1; non-blocking).
+fn wake(fd: i32) {
+    let one: u64 = 1;
+    // SAFETY: writes 8 bytes from a valid u64 to our eventfd.
+    unsafe { libc::write(fd, (&one as *const u64).cast(), 8) };
 }
 
 /// Cycle statistics printed at exit.
@@ -547,9 +569,11 @@ fn cycle_thread(
     let mut armed_once = false;
     let mut last_session = 0i64;
     loop {
-        // Serve the sockets until just before the deadline.
+        // Serve the sockets until just before the deadline (every bus once after the cycle).
+        let mut ready = u64::MAX;
         loop {
-            service(&mut bridge, &mut buses);
+            let now = clock::now();
+            service(&mut bridge, &mut buses, ready, now);
             if let Some(s) = bridge.poll_joint_status() {
                 let m = StatusMsg::from(s);
                 stats.statuses += 1;
@@ -558,12 +582,10 @@ fn cycle_thread(
                     stats.rtt.add(s.at.micros_since(s.sync_at));
                 }
                 if io.status_tx.try_send(m).is_ok() {
-                    let one: u64 = 1;
-                    // SAFETY: writes 8 bytes to our non-blocking eventfd.
-                    unsafe { libc::write(io.shared.wake, (&one as *const u64).cast(), 8) };
+                    wake(io.shared.wake);
                 }
             }
-            if let Some(r) = bridge.poll_bridge_status(clock::now()) {
+            if let Some(r) = bridge.poll_bridge_status(now) {
                 copy_report(r, &mut io.spare);
                 stats.reports += 1;
                 for (sum, b) in stats.load_sum.iter_mut().zip(&io.spare.buses) {
@@ -577,13 +599,27 @@ fn cycle_thread(
             while let Some(e) = bridge.poll_event() {
                 let _ = io.event_tx.try_send(e);
             }
-            let t = clock::now_ns();
+            let t = now.as_micros() * 1000;
             if t + margin_ns >= deadline {
                 break;
             }
-            let _ = poller.wait((deadline - margin_ns - t) / 1000);
+            ready = poller
+                .wait((deadline - margin_ns - t) / 1000)
+                .unwrap_or(u64::MAX);
         }
         clock::sleep_until_ns(deadline);
+        // TPDOs that came in during the last margin still belong to the cycle that ends now.
+        service(&mut bridge, &mut buses, u64::MAX, clock::now());
+        if let Some(s) = bridge.poll_joint_status() {
+            stats.statuses += 1;
+            if s.fresh.iter().all(|&f| f) {
+                stats.fresh += 1;
+                stats.rtt.add(s.at.micros_since(s.sync_at));
+            }
+            if io.status_tx.try_send(StatusMsg::from(s)).is_ok() {
+                wake(io.shared.wake);
+            }
+        }
         let t = clock::now_ns();
         let late = t.saturating_sub(deadline);
         stats.jitter.add(late / 1000);
@@ -647,7 +683,7 @@ fn cycle_thread(
         flush(&mut bridge, &mut buses, now);
     }
     // Let the last RPDOs out and report where the drives ended.
-    service(&mut bridge, &mut buses);
+    service(&mut bridge, &mut buses, u64::MAX, clock::now());
     while let Some(e) = bridge.poll_event() {
         let _ = io.event_tx.try_send(e);
     }

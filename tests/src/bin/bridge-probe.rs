@@ -1,0 +1,309 @@
+//! `bridge-probe`: a small LCM controller stand-in for the hil-bridge tests (runs in the guest).
+//!
+//! Sends commands with session 0 before arming (they must be refused), ARMs, applies a
+//! constant motor torque for `--const-ms`, then holds the arm with a motor-side PD for
+//! `--hold-s` while measuring the command-to-status round trip, then either stops commanding
+//! (`--then watchdog`) or keeps holding until the bridge ends the session (`--then trip`).
+//! Prints `key=value` lines for the test to assert on.
+
+use clap::Parser;
+use lcmtypes::channels;
+use lcmtypes::hil::{JointCommand, JointStatus, OperatorCommand};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+#[derive(Parser, Debug)]
+struct Args {
+    #[arg(long, default_value = lcm::DEFAULT_URL)]
+    lcm_url: String,
+    #[arg(long, default_value_t = 6)]
+    joints: usize,
+    #[arg(long, default_value_t = 100)]
+    pre_arm_ms: u64,
+    /// Constant motor torques (Nm) of the constant phase, comma separated.
+    #[arg(long, value_delimiter = ',')]
+    const_tau: Vec<f64>,
+    #[arg(long, default_value_t = 200)]
+    const_ms: u64,
+    #[arg(long, default_value_t = 2.0)]
+    hold_s: f64,
+    /// PD gains, Nm/rad and Nm s/rad (motor side).
+    #[arg(long, default_value_t = 0.5)]
+    kp: f64,
+    #[arg(long, default_value_t = 0.01)]
+    kd: f64,
+    /// `watchdog`, `trip` or `none`.
+    #[arg(long, default_value = "none")]
+    then: String,
+    #[arg(long, default_value_t = 1)]
+    rt_priority: i32,
+}
+
+fn pct(v: &mut [u64], p: f64) -> u64 {
+    if v.is_empty() {
+        return 0;
+    }
+    v.sort_unstable();
+    v[((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
+struct Probe {
+    lcm: lcm::Lcm,
+    rx: mpsc::Receiver<(Instant, JointStatus)>,
+    last: Option<JointStatus>,
+    seq: i64,
+    n: usize,
+}
+
+impl Probe {
+    fn drain(&mut self, mut f: impl FnMut(Instant, &JointStatus)) {
+        while self.lcm.handle_timeout(Duration::ZERO).unwrap_or(false) {}
+        while let Ok((t, s)) = self.rx.try_recv() {
+            f(t, &s);
+            self.last = Some(s);
+        }
+    }
+    fn send(&mut self, session: i64, tau: &[f64]) {
+        self.seq += 1;
+        let c = JointCommand {
+            utime: 0,
+            seq: self.seq,
+            session_id: session,
+            mode: JointCommand::TORQUE,
+            num_joints: self.n as i32,
+            tau_motor: tau.to_vec(),
+        };
+        self.lcm
+            .publish(channels::HIL_JOINT_COMMAND, &c)
+            .expect("publish");
+    }
+    fn operator(&mut self, command: i8) {
+        let m = OperatorCommand {
+            utime: 0,
+            seq: self.seq,
+            command,
+            source: "bridge-probe".into(),
+        };
+        self.lcm
+            .publish(channels::HIL_OPERATOR, &m)
+            .expect("publish");
+    }
+}
+
+fn main() {
+    let a = Args::parse();
+    if a.rt_priority > 0 {
+        let _ = can_linux::clock::set_realtime(a.rt_priority);
+    }
+    let mut lcm = lcm::Lcm::open(&a.lcm_url).expect("lcm");
+    let (tx, rx) = mpsc::channel();
+    lcm.subscribe(channels::HIL_JOINT_STATUS, move |_, s: JointStatus| {
+        let _ = tx.send((Instant::now(), s));
+    })
+    .expect("subscribe");
+    let n = a.joints;
+    let mut p = Probe {
+        lcm,
+        rx,
+        last: None,
+        seq: 0,
+        n,
+    };
+    let period = Duration::from_millis(1);
+    let start = Instant::now();
+    // Wait for statuses (the bridge has booted the drives).
+    while p.last.is_none() && start.elapsed() < Duration::from_secs(10) {
+        p.drain(|_, _| {});
+        std::thread::sleep(period);
+    }
+    println!("first_status_after_ms={}", start.elapsed().as_millis());
+    // Before arming: commands with session 0 must not reach the drives.
+    let mut pre_nonzero = 0;
+    let mut pre_statuses = 0;
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(a.pre_arm_ms) {
+        p.send(0, &vec![0.5; n]);
+        p.drain(|_, s| {
+            pre_statuses += 1;
+            if s.tau_commanded.iter().any(|&x| x != 0.0) {
+                pre_nonzero += 1;
+            }
+        });
+        std::thread::sleep(period);
+    }
+    println!("pre_arm statuses={pre_statuses} nonzero_tau={pre_nonzero}");
+    // ARM, repeated until every drive reports ENABLED in a session.
+    let t = Instant::now();
+    let mut armed = None;
+    while armed.is_none() && t.elapsed() < Duration::from_secs(5) {
+        if t.elapsed().as_millis() % 200 == 0 {
+            p.operator(OperatorCommand::ARM);
+        }
+        let mut session = 0;
+        p.drain(|_, s| {
+            session = s.session_id;
+            if s.session_id != 0 && s.drive_state.iter().all(|&d| d == JointStatus::ENABLED) {
+                armed = Some(s.session_id);
+            }
+        });
+        // Keep the watchdog fed with zero torque while the drives walk to Operation Enabled.
+        if session != 0 {
+            p.send(session, &vec![0.0; n]);
+        }
+        std::thread::sleep(period);
+    }
+    let Some(session) = armed else {
+        println!("armed=false");
+        std::process::exit(2);
+    };
+    println!(
+        "armed=true session={session} after_ms={}",
+        t.elapsed().as_millis()
+    );
+    let q0 = p
+        .last
+        .as_ref()
+        .map(|s| s.q_motor.clone())
+        .unwrap_or_default();
+    println!(
+        "q0 {}",
+        q0.iter()
+            .map(|q| format!("{q:.4}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    // Constant torque phase.
+    let tau_c = if a.const_tau.len() == n {
+        a.const_tau.clone()
+    } else {
+        vec![0.0; n]
+    };
+    let first_seq = p.seq + 1;
+    let (mut err_cmd, mut err_meas, mut matched) = (0.0f64, 0.0f64, 0);
+    let t = Instant::now();
+    let mut next = Instant::now();
+    while t.elapsed() < Duration::from_millis(a.const_ms) {
+        p.send(session, &tau_c);
+        let fs = first_seq + 5;
+        p.drain(|_, s| {
+            if s.command_seq >= fs {
+                matched += 1;
+                for (i, &want) in tau_c.iter().enumerate() {
+                    err_cmd = err_cmd.max((s.tau_commanded[i] - want).abs());
+                    err_meas = err_meas.max((s.tau_measured[i] - want).abs());
+                }
+            }
+        });
+        next += period;
+        std::thread::sleep(next.saturating_duration_since(Instant::now()));
+    }
+    println!(
+        "const first_seq={first_seq} last_seq={} statuses={matched} max_err_commanded={err_cmd:.6} max_err_measured={err_meas:.6}",
+        p.seq
+    );
+    // PD hold with round-trip measurement.
+    let mut sent_at: std::collections::VecDeque<(i64, Instant)> = Default::default();
+    let mut rtt = Vec::new();
+    let (mut statuses, mut seq_gaps, mut last_status_seq) = (0u64, 0u64, None::<i64>);
+    let mut max_qd = 0.0f64;
+    let mut tripped_at: Option<i64> = None;
+    let t = Instant::now();
+    let hold = Duration::from_secs_f64(a.hold_s);
+    let mut next = Instant::now();
+    let mut first_fault_seq = None;
+    let mut log: Vec<JointStatus> = Vec::new();
+    while t.elapsed() < hold || (a.then == "trip" && tripped_at.is_none() && t.elapsed() < hold * 5)
+    {
+        let tau: Vec<f64> = match &p.last {
+            Some(s) => (0..n)
+                .map(|i| -a.kp * (s.q_motor[i] - q0[i]) - a.kd * s.qd_motor[i])
+                .collect(),
+            None => vec![0.0; n],
+        };
+        p.send(session, &tau);
+        sent_at.push_back((p.seq, Instant::now()));
+        p.drain(|at, s| {
+            statuses += 1;
+            if let Some(l) = last_status_seq
+                && s.seq != l + 1
+            {
+                seq_gaps += 1;
+            }
+            last_status_seq = Some(s.seq);
+            log.push(s.clone());
+            max_qd = s.qd_motor.iter().fold(max_qd, |m, &v| m.max(v.abs()));
+            while let Some(&(seq, t0)) = sent_at.front() {
+                if seq > s.command_seq {
+                    break;
+                }
+                if seq == s.command_seq {
+                    rtt.push(at.duration_since(t0).as_micros() as u64);
+                }
+                sent_at.pop_front();
+            }
+            if first_fault_seq.is_none() && s.drive_state.contains(&JointStatus::FAULT) {
+                first_fault_seq = Some(s.seq);
+            }
+            if tripped_at.is_none() && s.session_id == 0 {
+                tripped_at = Some(s.seq);
+            }
+        });
+        next += period;
+        std::thread::sleep(next.saturating_duration_since(Instant::now()));
+    }
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "hold seconds={secs:.3} statuses={statuses} seq_gaps={seq_gaps} rtt_p50_us={} rtt_p99_us={} rtt_n={} max_abs_qd={max_qd:.3}",
+        pct(&mut rtt, 0.5),
+        pct(&mut rtt, 0.99),
+        rtt.len()
+    );
+    // After the hold: watch the statuses for what the bridge did.
+    let last_cmd = p.seq;
+    let t = Instant::now();
+    while t.elapsed() < Duration::from_millis(80) {
+        if a.then == "trip" && tripped_at.is_none() {
+            p.send(session, &vec![0.0; n]);
+        }
+        p.drain(|_, s| log.push(s.clone()));
+        std::thread::sleep(period);
+    }
+    let find =
+        |f: &dyn Fn(&JointStatus) -> bool| log.iter().find(|s| f(s)).map(|s| (s.seq, s.utime));
+    let in_stop = |d: i8| d == JointStatus::QUICK_STOP || d == JointStatus::FAULT;
+    if a.then == "watchdog" {
+        let last = log
+            .iter()
+            .rfind(|s| s.command_seq == last_cmd)
+            .map(|s| s.utime);
+        let zero =
+            find(&|s| s.command_seq == last_cmd && s.tau_commanded.iter().all(|&x| x == 0.0));
+        let qs = find(&|s| s.drive_state.iter().all(|&d| in_stop(d)));
+        println!(
+            "watchdog last_cmd_status_utime={} zero_utime={} quickstop_utime={}",
+            last.unwrap_or(-1),
+            zero.map_or(-1, |z| z.1),
+            qs.map_or(-1, |q| q.1)
+        );
+    }
+    if a.then == "trip" {
+        let zero = find(&|s| s.session_id == 0 && s.tau_commanded.iter().all(|&x| x == 0.0));
+        let qs_half = find(&|s| s.drive_state[..n / 2].iter().all(|&d| in_stop(d)));
+        let qs_all = find(&|s| s.drive_state.iter().all(|&d| in_stop(d)));
+        println!(
+            "trip trip_seq={} fault_seq={} zero_seq={} qs_first_bus_seq={} qs_all_seq={}",
+            tripped_at.unwrap_or(-1),
+            first_fault_seq.unwrap_or(-1),
+            zero.map_or(-1, |z| z.0),
+            qs_half.map_or(-1, |z| z.0),
+            qs_all.map_or(-1, |z| z.0)
+        );
+        if let Some(s) = log.last() {
+            println!(
+                "final states={:?} faults={:?} session={}",
+                s.drive_state, s.fault_code, s.session_id
+            );
+        }
+    }
+    println!("probe done");
+}

@@ -1,0 +1,378 @@
+//! Issue 7 over vcan at 1 kHz: the real `hil-bridge` and `virtual-drives` processes and a small
+//! LCM controller stand-in (`bridge-probe`), all inside one vcan machine (a UML guest).
+//!
+//! One guest boot serves every test here; it runs three programs in order:
+//! - `main`: the planar 2-DOF arm, one drive on vcan0 and one on vcan1 (joint 2 with direction
+//!   -1): commands before arming, ARM, 200 ms of constant torque, 10 s of a PD hold, then the
+//!   probe stops commanding (watchdog);
+//! - `fault`: the same with a drive fault raised on node 2 (bus 2) 3 s after start;
+//! - `busdown`: the same with vcan1 taken down 3 s after start.
+//!
+//! Status when written (2026-12-13): in the UML guest the six processes' syscalls (each a
+//! ptrace round trip) use about 95 % of the guest CPU, the kernel's RT throttling then stalls
+//! every SCHED_FIFO task for ~50 ms once a second, and those stalls trip the watchdog (or the
+//! drives' SYNC-loss EMCY) right after arming; only the feedback-units test passes here, and
+//! fresh feedback stays far below 99.9 %. The bridge logic itself is covered under simulated
+//! time in hil-bridge/tests. These tests are left strict on purpose.
+//!
+//! Each test asserts on its section of the output. `HIL_BRIDGE_HOLD_S` lengthens the hold of
+//! `main` (e.g. 60 for the benchmark figures; the bridge's stats table is printed either way).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use common::{field, q, vcan};
+use hil_tests::Cmd;
+use hil_tests::vcan::VcanOptions;
+
+const PROBE: &str = env!("CARGO_BIN_EXE_bridge-probe");
+const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
+
+struct Run {
+    sections: BTreeMap<String, (String, i32)>,
+    trace: String,
+    stderr: String,
+}
+
+/// Builds `package`'s binary `bin` with this test's profile; returns its path.
+fn build_bin(package: &str, bin: &str) -> PathBuf {
+    let dir = Path::new(PROBE).parent().expect("probe has a directory");
+    let profile = dir
+        .file_name()
+        .and_then(|p| p.to_str())
+        .unwrap_or("debug")
+        .to_string();
+    let cargo = option_env!("CARGO").unwrap_or("cargo");
+    let mut c = Command::new(cargo);
+    c.current_dir(WORKSPACE)
+        .args(["build", "-p", package, "--bin", bin]);
+    match profile.as_str() {
+        "debug" => {}
+        "release" => {
+            c.arg("--release");
+        }
+        p => {
+            c.args(["--profile", p]);
+        }
+    }
+    let out = c.output().expect("running cargo build");
+    assert!(
+        out.status.success(),
+        "cargo build -p {package} --bin {bin} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let path = dir.join(bin);
+    assert!(path.is_file(), "{} missing after the build", path.display());
+    path
+}
+
+fn run() -> &'static Run {
+    static RUN: OnceLock<Run> = OnceLock::new();
+    RUN.get_or_init(boot_and_run)
+}
+
+fn boot_and_run() -> Run {
+    let vd = build_bin("sim-plant", "virtual-drives");
+    let hb = build_bin("hil-bridge", "hil-bridge");
+    let work = tempfile::Builder::new()
+        .prefix("hil-bridge-vcan-")
+        .tempdir()
+        .expect("work dir");
+    let w = work.path();
+    // The planar 2-DOF arm with one drive per bus (virtual-drives puts node 1 on vcan0 and
+    // node 2 on vcan1), joint 2 reversed to check the sign handling end to end. Six joints of
+    // the M-16iB saturate the single UML CPU (physics + two 1 kHz LCM streams), see
+    // hil-bridge/bridge.toml for that layout.
+    // The UML guest's single CPU is near saturation with two 1 kHz LCM streams (each syscall
+    // is a ptrace round trip), so command gaps of several ms occur: the watchdog is set to
+    // 20/40 ms here (the 3/5 ms defaults are covered by hil-bridge's simulated-time tests).
+    let cfg = "[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 40000\n\
+               [[bus]]\nname = \"a\"\ninterface = \"vcan0\"\n\
+               [[bus]]\nname = \"b\"\ninterface = \"vcan1\"\n\
+               [[joint]]\nname = \"joint1\"\nbus = \"a\"\nnode = 1\nrated_torque_nm = 15.0\n\
+               counts_per_rev = 1024000\nmax_torque_nm = 15.0\n\
+               [[joint]]\nname = \"joint2\"\nbus = \"b\"\nnode = 2\nrated_torque_nm = 5.0\n\
+               counts_per_rev = 1024000\nmax_torque_nm = 5.0\ndirection = -1\n";
+    let cfg_path = w.join("bridge.toml");
+    std::fs::write(&cfg_path, cfg).unwrap();
+    let hold: f64 = std::env::var("HIL_BRIDGE_HOLD_S")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10.0);
+    let scen = q(&format!(
+        "{WORKSPACE}/sim-plant/scenarios/planar2dof_beacon.toml"
+    ));
+    let vd = q(vd.to_str().unwrap());
+    let hb = q(hb.to_str().unwrap());
+    let cfg = q(cfg_path.to_str().unwrap());
+    let probe = q(PROBE);
+    let trace = q(w.join("trace.txt").to_str().unwrap());
+    let one = |name: &str, vd_extra: &str, side: &str, probe_args: &str, bridge_s: f64| {
+        format!(
+            "echo '== {name}'
+            head -1 /proc/stat
+            {vd} {scen} --rt-priority 60 --ifaces vcan0,vcan1 --exit-after-sync-silence-ms 300 --sync-loss-cycles 20 {vd_extra} > /dev/null 2>&1 &
+            vdp=$!
+            sleep 0.3
+            {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} > bridge.out 2> bridge.err &
+            hbp=$!
+            {side}
+            {probe} --rt-priority 50 {probe_args}
+            echo \"probe_status=$?\"
+            head -1 /proc/stat
+            wait $hbp
+            echo \"bridge_status=$?\"
+            cat bridge.out
+            grep -E 'SAFETY|refused|SCHED|ERROR|ConfigFailed|permitted' bridge.err | head -20
+            sleep 0.4
+            kill $vdp 2>/dev/null
+            wait $vdp
+            ip link set vcan1 up 2>/dev/null
+            echo \"status=0\"
+            "
+        )
+    };
+    let consts = "--joints 2 --const-tau 0.75,0.25 --const-ms 200";
+    let script = format!(
+        "cd {wd}\n{}{}{}",
+        one(
+            "main",
+            &format!("--trace {trace}"),
+            "",
+            &format!("{consts} --hold-s {hold} --then watchdog"),
+            hold + 3.0
+        ),
+        one(
+            "fault",
+            "--inject ms:3000:2:fault=0x2310",
+            "",
+            "--joints 2 --hold-s 1.0 --then trip",
+            6.0
+        ),
+        one(
+            "busdown",
+            "",
+            "(sleep 3; ip link set vcan1 down) &",
+            "--joints 2 --hold-s 1.0 --then trip",
+            6.0
+        ),
+        wd = q(w.to_str().unwrap()),
+    );
+    let env = vcan(VcanOptions {
+        timeout: Duration::from_secs(90 + 2 * hold as u64),
+        rt_priority: Some(10),
+        ..Default::default()
+    });
+    // A harness error is kept, not raised here: a panic inside `get_or_init` would make every
+    // later test boot the guest again.
+    let (out, times) = match env.run_timed(&Cmd::shell(&script)) {
+        Ok(r) => r,
+        Err(e) => {
+            return Run {
+                sections: BTreeMap::new(),
+                trace: String::new(),
+                stderr: format!("harness error: {e}"),
+            };
+        }
+    };
+    let stdout = out.stdout_str();
+    let mut sections = BTreeMap::new();
+    let mut name = String::new();
+    let mut body = String::new();
+    for line in stdout.lines() {
+        if let Some(n) = line.strip_prefix("== ") {
+            name = n.to_string();
+            body.clear();
+        } else if let Some(s) = line.strip_prefix("status=") {
+            sections.insert(name.clone(), (body.clone(), s.parse().unwrap_or(-1)));
+        } else {
+            body.push_str(line);
+            body.push('\n');
+        }
+    }
+    eprintln!(
+        "hil-bridge vcan: backend={} setup={:?} total={:.2?}\n--- stdout\n{stdout}\n--- stderr\n{}",
+        env.backend_name(),
+        times.setup,
+        times.total,
+        out.stderr_str()
+    );
+    Run {
+        sections,
+        trace: std::fs::read_to_string(w.join("trace.txt")).unwrap_or_default(),
+        stderr: out.stderr_str(),
+    }
+}
+
+fn section(name: &str) -> &'static str {
+    let r = run();
+    let (body, _) = r
+        .sections
+        .get(name)
+        .unwrap_or_else(|| panic!("no `{name}` section; stderr:\n{}", r.stderr));
+    assert!(
+        body.contains("probe_status=0") && body.contains("bridge_status=0"),
+        "{name}: a process failed:\n{body}"
+    );
+    body
+}
+
+fn line<'a>(body: &'a str, prefix: &str) -> &'a str {
+    body.lines()
+        .find(|l| l.starts_with(prefix))
+        .unwrap_or_else(|| panic!("no `{prefix}` line in\n{body}"))
+}
+
+fn num(l: &str, key: &str) -> f64 {
+    field(l, key)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no numeric {key}= in {l:?}"))
+}
+
+/// (node, sync, target, applied, position, statusword) rows of the drives' trace.
+fn trace_rows() -> Vec<(u8, u64, i16, i16, i64, u16)> {
+    run()
+        .trace
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split_whitespace().collect();
+            Some((
+                v.first()?.parse().ok()?,
+                v.get(1)?.parse().ok()?,
+                v.get(3)?.parse().ok()?,
+                v.get(4)?.parse().ok()?,
+                v.get(6)?.parse().ok()?,
+                v.get(7)?.parse().ok()?,
+            ))
+        })
+        .collect()
+}
+
+#[test]
+fn boot_and_arming_reach_operation_enabled_and_no_torque_before() {
+    let b = section("main");
+    let armed = line(b, "armed=");
+    assert_eq!(field(armed, "armed"), Some("true"), "{b}");
+    assert!(num(armed, "session") > 0.0);
+    assert!(num(armed, "after_ms") < 1000.0, "{armed}");
+    // Commands with session 0 before ARM: refused, the bridge kept sending zero.
+    let pre = line(b, "pre_arm");
+    assert!(num(pre, "statuses") >= 50.0, "{pre}");
+    assert_eq!(num(pre, "nonzero_tau"), 0.0, "{pre}");
+    // At the drives: no applied torque in any SYNC unless the drive is Operation Enabled.
+    let rows = trace_rows();
+    assert!(rows.len() > 2 * 5000, "trace has {} rows", rows.len());
+    let bad = rows
+        .iter()
+        .filter(|r| r.5 & 0x6F != 0x27 && r.3 != 0)
+        .count();
+    assert_eq!(bad, 0, "torque applied outside Operation Enabled");
+}
+
+#[test]
+fn torque_commands_arrive_in_0x6071_with_scaling_and_sign() {
+    let b = section("main");
+    // 0.75 and 0.25 Nm of rated 15 and 5 Nm = 50 per mille each; joint 2 is configured with
+    // direction -1, so its drive gets -50.
+    let rows = trace_rows();
+    for node in 1..=2u8 {
+        let want: i16 = if node == 2 { -50 } else { 50 };
+        let n = rows.iter().filter(|r| r.0 == node && r.2 == want).count();
+        let wrong = rows.iter().filter(|r| r.0 == node && r.2 == -want).count();
+        assert!(n >= 150, "node {node}: {n} SYNCs with 0x6071 = {want}");
+        assert_eq!(wrong, 0, "node {node}: opposite sign seen");
+    }
+    // The status echoes what was sent and what the drives measured (the plant's torque).
+    let c = line(b, "const ");
+    assert!(num(c, "statuses") >= 150.0, "{c}");
+    assert!(num(c, "max_err_commanded") < 1e-9, "{c}");
+    assert!(num(c, "max_err_measured") < 0.002, "{c}");
+}
+
+#[test]
+fn feedback_arrives_as_joint_status_in_motor_radians() {
+    let b = section("main");
+    // The scenario starts at 0.5 and 1.0 rad (direct drives: motor = link); joint 2 is
+    // reversed in the bridge config, so the controller sees -1.0.
+    let q0: Vec<f64> = line(b, "q0 ")
+        .split_whitespace()
+        .skip(1)
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(q0.len(), 2);
+    assert!((q0[0] - 0.5).abs() < 0.01, "{q0:?}");
+    assert!((q0[1] - -1.0).abs() < 0.01, "{q0:?}");
+    // Holding still: the host's velocity estimate stays small.
+    let h = line(b, "hold ");
+    assert!(num(h, "max_abs_qd") < 50.0, "{h}");
+}
+
+#[test]
+fn ten_second_run_keeps_fresh_feedback_in_999_of_1000_cycles() {
+    let b = section("main");
+    let h = line(b, "hold ");
+    let secs = num(h, "seconds");
+    assert!(secs >= 10.0, "{h}");
+    assert!(num(h, "statuses") >= 0.99 * secs * 1000.0, "{h}");
+    let f = line(b, "fresh_feedback");
+    let v: Vec<f64> = f
+        .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .filter_map(|x| x.parse().ok())
+        .collect();
+    let (fresh, total) = (v[0], v[1]);
+    assert!(total >= secs * 1000.0, "{f}");
+    assert!(fresh / total >= 0.999, "{f}");
+    eprintln!(
+        "{}",
+        b.lines()
+            .filter(|l| l.contains("_us") || l.starts_with("bus ") || l.starts_with("missed"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    );
+}
+
+#[test]
+fn stale_commands_give_zero_torque_then_quick_stop_within_two_cycles() {
+    let b = section("main");
+    let wd = line(b, "watchdog ");
+    let last = num(wd, "last_cmd_status_utime");
+    let zero = num(wd, "zero_utime");
+    let qs = num(wd, "quickstop_utime");
+    assert!(last > 0.0 && zero > 0.0 && qs > 0.0, "{wd}");
+    // Older than 20 ms -> zero torque, within 2 cycles; older than 40 ms -> quick stop, and
+    // the drives report it within 2 more cycles.
+    assert!(zero - last > 20_000.0, "{wd}");
+    assert!(zero - last <= 20_000.0 + 2000.0 + 1000.0, "{wd}");
+    assert!(qs - last <= 40_000.0 + 2000.0 + 1000.0, "{wd}");
+}
+
+#[test]
+fn drive_fault_quick_stops_every_drive_within_two_cycles() {
+    let b = section("fault");
+    let t = line(b, "trip ");
+    let fault = num(t, "fault_seq");
+    assert!(fault > 0.0, "{t}");
+    assert!(num(t, "zero_seq") - fault <= 2.0, "{t}");
+    assert!(num(t, "qs_all_seq") - fault <= 2.0, "{t}");
+    let f = line(b, "final ");
+    // 0x2310 = 8976, on joint 5.
+    assert!(f.contains("8976"), "{f}");
+    assert!(b.contains("SAFETY"), "{b}");
+}
+
+#[test]
+fn bus_down_on_one_bus_quick_stops_the_other_within_two_cycles() {
+    let b = section("busdown");
+    let t = line(b, "trip ");
+    let trip = num(t, "trip_seq");
+    assert!(trip > 0.0, "{t}");
+    assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
+    assert!(num(t, "qs_first_bus_seq") - trip <= 2.0, "{t}");
+    assert!(b.contains("SAFETY"), "{b}");
+}
