@@ -77,6 +77,8 @@ struct Figures {
     sat_share: f64,
     /// Worst pre-clamp excess over the limit, over all joints and steps [% of the limit].
     worst_excess_pct: f64,
+    /// Largest |W - target| after W first came within `CONVERGED_M` [m] (overshoot, lost lock).
+    overshoot_m: f64,
     /// Same two figures over J1-J3 only (the joints the constrained QP plans).
     sat13_share: f64,
     worst13_pct: f64,
@@ -107,6 +109,7 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
     let (mut sat13, mut worst13) = (0usize, 0.0f64);
     let mut last_outside: Option<i64> = Some(0);
     let mut rel_path = Vec::new();
+    let (mut first_in, mut overshoot) = (false, 0.0f64);
     let mut q = [0.0; 6];
     let mut qd = [0.0; 6];
     for k in 0..steps {
@@ -150,6 +153,11 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
         let rel = w - truth.pose.translation.vector;
         let tool_rot = sim.plant_mut().frame_pose(tool).rotation;
         let rot_err = tool_rot.angle_to(&(truth.pose.rotation * r_grasp));
+        if first_in {
+            overshoot = overshoot.max(rel.norm());
+        } else if rel.norm() < CONVERGED_M {
+            first_in = true;
+        }
         if rel.norm() >= CONVERGED_M {
             last_outside = Some(k + 1);
         }
@@ -176,6 +184,7 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
         rms_est_m: (sq_e / n).sqrt(),
         sat_share: sat_steps as f64 / steps as f64,
         worst_excess_pct: worst,
+        overshoot_m: overshoot,
         sat13_share: sat13 as f64 / steps as f64,
         worst13_pct: worst13,
         rel_path,
@@ -192,7 +201,7 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
 fn report(name: &str, f: &Figures) {
     println!(
         "{name}: convergence {} s, steady RMS pos {:.2} mm, rot {:.4} rad, VSDC est {:.2} mm, \
-         saturated {:.1} % of steps, worst excess {:.1} %; J1-J3 saturated {:.1} %, worst {:.1} %; qp (applied, failed, fallback steps) {:?}",
+         saturated {:.1} % of steps, worst excess {:.1} %, overshoot {:.1} mm; J1-J3 saturated {:.1} %, worst {:.1} %; qp (applied, failed, fallback steps) {:?}",
         f.convergence_s
             .map_or("never".to_string(), |t| format!("{t:.3}")),
         f.rms_pos_m * 1e3,
@@ -200,6 +209,7 @@ fn report(name: &str, f: &Figures) {
         f.rms_est_m * 1e3,
         f.sat_share * 100.0,
         f.worst_excess_pct,
+        f.overshoot_m * 1e3,
         f.sat13_share * 100.0,
         f.worst13_pct,
         f.qp
@@ -278,6 +288,14 @@ fn fig8_aggressive_jacobian_saturates() {
     );
     assert!(a.worst13_pct > 300.0, "worst excess {} %", a.worst13_pct);
     assert!(a.worst13_pct > m.worst13_pct);
+    // Tracking degrades: after W first arrives within 50 mm, the saturated run loses lock by
+    // up to 96 mm (moderate: 50 mm). Its steady RMS once settled is not worse (9.3 vs 16.3 mm).
+    assert!(
+        a.overshoot_m > 1.5 * m.overshoot_m,
+        "overshoot {} vs {} m",
+        a.overshoot_m,
+        m.overshoot_m
+    );
 }
 
 #[test]
