@@ -371,3 +371,200 @@ fn lockstep_runs_are_bit_for_bit_repeatable() {
     assert_eq!(a.rel_path.len(), 200);
     assert_eq!(a, b);
 }
+
+/// Fig 10: the direct-drive planar 2-DOF arm follows the beacon with the constrained optimal
+/// KVS. `Controller` is 6-DOF only, so this wires the same laws the way it does (VSDC, eq 10-13
+/// QP, RDC) for two joints: the QP's third joint is a free dummy (unit inertia, no target
+/// motion, loose limits) and the arm IK is the two-link closed form.
+#[test]
+fn fig10_planar_2dof_constrained_kvs_follows_the_beacon() {
+    use controller::kvs::optimal::{
+        HorizonInput, KvsReference3, OptimalKvs, OptimalKvsConfig, OptimalKvsInputs,
+    };
+    use controller::rdc::{Rdc, RdcConfig, RdcInputs, RdcOutputs};
+    use controller::vsdc::{MeasurementOutcome, PredictedPoint, Vsdc, VsdcConfig, VsdcInputs};
+    use nalgebra::{Matrix2, Matrix3, Vector2};
+    use robot_model::{Data, coriolis_matrix, crba, forward_kinematics, gravity};
+    use sim_plant::scenario::TargetConfig;
+
+    let p = root().join("sim-plant/scenarios/planar2dof_beacon.toml");
+    let s = Scenario::load(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let height = match &s.target {
+        TargetConfig::Beacon(b) => b.height,
+        _ => panic!("{}: target is not a beacon", p.display()),
+    };
+    let model = Model::from_robot_dir(robot_model::robot_dir("planar2dof")).expect("planar2dof");
+    let tip = model.frame_id("tip").expect("tip frame");
+    let mut data = Data::new(&model);
+    let mut sim = Simulation::from_scenario(&s).unwrap_or_else(|e| panic!("{e}"));
+    sim.operator(Operator::Arm);
+    // Link lengths of planar2dof.urdf (joint2 and tip origins) [m].
+    let (l1, l2) = (0.30, 0.30);
+    let ik = |p: &Vector3<f64>, elbow: f64| -> Option<Vector2<f64>> {
+        let c2 = (p.x * p.x + p.y * p.y - l1 * l1 - l2 * l2) / (2.0 * l1 * l2);
+        if c2.abs() > 1.0 {
+            return None;
+        }
+        let q2 = elbow.signum() * (1.0 - c2 * c2).sqrt().atan2(c2);
+        let q1 = p.y.atan2(p.x) - (l2 * q2.sin()).atan2(l1 + l2 * q2.cos());
+        Some(Vector2::new(q1, q2))
+    };
+    let jac = |q: &Vector2<f64>| {
+        let (s1, c1) = q.x.sin_cos();
+        let (s12, c12) = (q.x + q.y).sin_cos();
+        Matrix2::new(-l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12)
+    };
+    let mut vsdc = Vsdc::new(VsdcConfig::default()).unwrap_or_else(|e| panic!("{e}"));
+    // The drives' 12.5 rad/s and 15 / 5 Nm (direct drive); the dummy joint is unconstrained.
+    let kcfg = OptimalKvsConfig {
+        v_max: [12.5, 12.5, 100.0],
+        tau_max: [15.0, 5.0, 1e3],
+        ..Default::default()
+    };
+    let n = kcfg.horizon;
+    let mut kvs = OptimalKvs::new(kcfg, false).unwrap_or_else(|e| panic!("{e}"));
+    let mut rdc =
+        Rdc::new(&model, RdcConfig::robust(2, 200.0, 1.0, 20.0)).unwrap_or_else(|e| panic!("{e}"));
+    let limits = rdc.torque_limits().to_vec();
+    let mut hz = vec![PredictedPoint::default(); n];
+    let mut q_tgt = vec![Vector3::zeros(); n];
+    let mut qd_tgt = vec![Vector3::zeros(); n];
+    let mut est = Default::default();
+    let mut r3 = KvsReference3::default();
+    let mut out = RdcOutputs::default();
+    let steps = 8000i64;
+    let (mut sq, mut n_tail, mut sat, mut worst) = (0.0, 0usize, 0usize, 0.0f64);
+    let mut last_outside = 0i64;
+    let d0 = sim.plant().outputs().q_motor.clone();
+    kvs.reset(Vector3::new(d0[0], d0[1], 0.0), Vector3::zeros());
+    for k in 0..steps {
+        let now = sim.now_us();
+        let d = sim.plant().outputs();
+        let (q, qd) = ([d.q_motor[0], d.q_motor[1]], [d.qd_motor[0], d.qd_motor[1]]);
+        forward_kinematics(&model, &mut data, &q, Coordinates::Motor).expect("fk");
+        let cam = sim_plant::plant::se3_to_isometry(data.frame_placement(tip));
+        // PSD: the image point times the depth to the beacon's plane (known height).
+        let depth = height - cam.translation.vector.z;
+        let measurement = sim.poll_camera().map(|m| CameraMeasurement {
+            capture_us: m.capture_utime,
+            valid: m.valid,
+            position: Vector3::new(m.image_point[0] * depth, m.image_point[1] * depth, depth),
+            orientation: None,
+            position_sigma: m.position_sigma * depth,
+        });
+        vsdc.step(
+            now,
+            &VsdcInputs {
+                camera_pose: cam,
+                measurement,
+            },
+            &mut est,
+        );
+        let mut horizon = None;
+        if est.outcome == MeasurementOutcome::Fused && !est.stop_approaching {
+            vsdc.predict_horizon(&mut hz);
+            let mut ok = true;
+            for i in 0..n {
+                match ik(&hz[i].position, q[1]) {
+                    Some(a) => {
+                        let v = jac(&a).lu().solve(&hz[i].velocity.xy()).unwrap_or_default();
+                        q_tgt[i] = Vector3::new(a.x, a.y, 0.0);
+                        qd_tgt[i] = Vector3::new(v.x, v.y, 0.0);
+                    }
+                    None => ok = false,
+                }
+            }
+            let m2 = crba(&model, &mut data, &q, Coordinates::Motor)
+                .expect("crba")
+                .clone();
+            let c2 = coriolis_matrix(&model, &mut data, &q, &qd, Coordinates::Motor)
+                .expect("coriolis")
+                .clone();
+            let g2 = gravity(&model, &mut data, &q, Coordinates::Motor)
+                .expect("gravity")
+                .clone();
+            let mut m = Matrix3::identity();
+            let mut c = Matrix3::zeros();
+            let mut g = Vector3::zeros();
+            for i in 0..2 {
+                g[i] = g2[i];
+                for j in 0..2 {
+                    m[(i, j)] = m2[(i, j)];
+                    c[(i, j)] = c2[(i, j)];
+                }
+            }
+            if ok {
+                horizon = Some((m, c, g));
+            }
+        }
+        let inputs = OptimalKvsInputs {
+            q: Vector3::new(q[0], q[1], r3.q_d[2]),
+            qd: Vector3::new(qd[0], qd[1], r3.qd_d[2]),
+            horizon: horizon.map(|(m, c, g)| HorizonInput {
+                q_tgt: &q_tgt,
+                qd_tgt: &qd_tgt,
+                m,
+                c,
+                g,
+            }),
+        };
+        kvs.step(k, &inputs, &mut r3);
+        rdc.step(
+            &model,
+            1e-3,
+            &RdcInputs {
+                q: &q,
+                qd: &qd,
+                q_d: &r3.q_d.as_slice()[..2],
+                qd_d: &r3.qd_d.as_slice()[..2],
+                qdd_d: &r3.qdd_d.as_slice()[..2],
+            },
+            &mut out,
+        )
+        .expect("rdc step");
+        let ex = |j: usize| (out.tau_unclamped[j].abs() / limits[j] - 1.0) * 100.0;
+        let e = ex(0).max(ex(1));
+        if e > 0.0 {
+            sat += 1;
+        }
+        worst = worst.max(e);
+        sim.handle_command(&CommandIn {
+            seq: k,
+            session_id: sim.session_id(),
+            torque_mode: true,
+            tau_motor: &out.tau[..2],
+        });
+        sim.step();
+        let b = sim.truth().pose.translation.vector;
+        let t = sim.plant_mut().frame_pose(tip).translation.vector;
+        let err = (t.xy() - b.xy()).norm();
+        if err >= 0.01 {
+            last_outside = k + 1;
+        }
+        if k >= steps - 1000 {
+            sq += err * err;
+            n_tail += 1;
+        }
+    }
+    let rms = (sq / n_tail as f64).sqrt();
+    let c = kvs.counters();
+    println!(
+        "fig10 planar: converged (10 mm) at {:.3} s, steady RMS {:.2} mm, torque over limit \
+         {:.1} % of steps, worst excess {:.1} %, {c:?}",
+        last_outside as f64 * 1e-3,
+        rms * 1e3,
+        sat as f64 / steps as f64 * 100.0,
+        worst
+    );
+    // Measured 0.33 s to stay within 10 mm (the bench's threshold) from the start pose.
+    assert!(last_outside < 2000, "converged only at step {last_outside}");
+    // PSD noise 0.001 image units at 0.5 m depth is 0.5 mm; measured 1.6 mm RMS.
+    assert!(rms < 0.005, "RMS {rms} m");
+    // "Torque mostly within limits": measured over on 4.8 % of steps, worst 71 %.
+    assert!(
+        (sat as f64) < 0.10 * steps as f64,
+        "over the limit on {sat} steps"
+    );
+    assert!(worst < 100.0, "worst excess {worst} %");
+    assert!(c.plans_applied >= 200, "{c:?}");
+}
