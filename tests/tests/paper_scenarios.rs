@@ -1,8 +1,14 @@
-//! The paper's scenarios (Figs 6, 7, 8, 12) as closed-loop runs of the real controller
+//! The paper's scenarios (Figs 6, 7, 8, 10, 12) as closed-loop runs of the real controller
 //! (`controller::core::Controller`: VSDC + KVS + RDC) against the real simulated cell
 //! (`sim_plant::sim::Simulation`: flexible joints, friction, saturation, encoders, swinging
 //! target, 30 Hz / 33 ms noisy stereo camera), stepped together in lockstep at 1 ms with fixed
 //! seeds: no LCM, no clock, so every run is bit-for-bit repeatable.
+//!
+//! What the harness adds between the two (see `swinging_scenario` and `run`): the arm starts
+//! off the J5 = 0 wrist singularity, the sensor is set back along its axis so it can still see
+//! the grasp point when W reaches it, and the measured target rotation is composed with the
+//! start grasp orientation before the controller's wrist IK sees it. Fig 10 (2-DOF) wires the
+//! laws itself because `Controller` takes 6 joints only.
 //!
 //! Notation: q_d, qd_d, qdd_d are the KVS joint references; K_kvs (`k_kvs`) the per-axis gain
 //! of the Jacobian law (eq 3/9); W the wrist point, which the target's grasp point must meet.
@@ -369,6 +375,17 @@ fn lockstep_runs_are_bit_for_bit_repeatable() {
     let a = run(&swinging_scenario(), moderate(), 2.0);
     let b = run(&swinging_scenario(), moderate(), 2.0);
     assert_eq!(a.rel_path.len(), 200);
+    assert_eq!(a, b);
+    // The optimal law solves its QP inline in lockstep, so it repeats too.
+    let mut c = moderate();
+    c.kvs_law = KvsLaw::Optimal;
+    let a = run(&swinging_scenario(), c.clone(), 2.0);
+    let b = run(&swinging_scenario(), c, 2.0);
+    assert!(
+        a.qp.is_some_and(|(applied, _, _)| applied > 50),
+        "{:?}",
+        a.qp
+    );
     assert_eq!(a, b);
 }
 
