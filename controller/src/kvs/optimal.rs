@@ -562,7 +562,7 @@ enum Backend {
     Inline(Box<OptimalKvsQp>, Box<QpPlan>),
     Worker {
         tx: Option<Sender<QpProblem>>,
-        rx: Receiver<QpPlan>,
+        rx: Option<Receiver<QpPlan>>,
         handle: Option<JoinHandle<()>>,
     },
 }
@@ -616,7 +616,7 @@ impl OptimalKvs {
                 })?;
             Backend::Worker {
                 tx: Some(tx),
-                rx,
+                rx: Some(rx),
                 handle: Some(handle),
             }
         } else {
@@ -647,7 +647,7 @@ impl OptimalKvs {
     /// (always false inline). Lets tests and lockstep runs wait outside the 1 kHz step.
     pub fn plan_ready(&self) -> bool {
         match &self.backend {
-            Backend::Worker { rx, .. } => !rx.is_empty(),
+            Backend::Worker { rx, .. } => rx.as_ref().is_some_and(|r| !r.is_empty()),
             Backend::Inline(..) => false,
         }
     }
@@ -714,7 +714,7 @@ impl OptimalKvs {
             self.reset(inp.q, inp.qd);
         }
         // 1. Collect a finished plan, never waiting.
-        if let Backend::Worker { rx, .. } = &self.backend
+        if let Backend::Worker { rx: Some(rx), .. } = &self.backend
             && let Ok(plan) = rx.try_recv()
         {
             self.accept(&plan, now_step);
@@ -839,8 +839,11 @@ impl OptimalKvs {
 
 impl Drop for OptimalKvs {
     fn drop(&mut self) {
-        if let Backend::Worker { tx, handle, .. } = &mut self.backend {
+        if let Backend::Worker { tx, rx, handle } = &mut self.backend {
+            // Close both channels first: a worker blocked on sending a plan nobody will read
+            // must see the disconnect, or the join below would wait forever.
             tx.take();
+            rx.take();
             if let Some(h) = handle.take() {
                 // The worker exits once the request channel closes; its result is irrelevant.
                 let _ = h.join();

@@ -258,3 +258,45 @@ fn config_errors_name_the_field() {
     };
     assert_eq!(bad.validate().unwrap_err().field, "kvs.optimal.tau_max");
 }
+
+#[test]
+fn dropping_with_an_uncollected_plan_does_not_hang() {
+    // Two requests without stepping in between: the worker finishes the first and blocks on
+    // handing it over; drop must still return.
+    let mut kvs = OptimalKvs::new(
+        OptimalKvsConfig {
+            solver_time_limit: 1e3,
+            ..OptimalKvsConfig::default()
+        },
+        true,
+    )
+    .unwrap();
+    let n = kvs.config().horizon;
+    let tq = vec![Vector3::new(0.1, 0.0, 0.0); n];
+    let tqd = vec![Vector3::zeros(); n];
+    let mut out = KvsReference3::default();
+    for k in 0..3 {
+        let horizon = Some(HorizonInput {
+            q_tgt: &tq,
+            qd_tgt: &tqd,
+            m: Matrix3::from_diagonal_element(0.01),
+            c: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        });
+        kvs.step(
+            k,
+            &OptimalKvsInputs {
+                q: Vector3::zeros(),
+                qd: Vector3::zeros(),
+                horizon,
+            },
+            &mut out,
+        );
+    }
+    let mut spins = 0;
+    while !kvs.plan_ready() && spins < 50_000 {
+        std::thread::sleep(std::time::Duration::from_micros(100));
+        spins += 1;
+    }
+    drop(kvs);
+}
