@@ -2,8 +2,8 @@
 //!
 //! - [`CanLinux`]: one non-blocking CAN_RAW socket on one interface (classic, or CAN FD with
 //!   `CAN_RAW_FD_FRAMES`), implementing [`canopen::bus::CanBus`]. Frames are read and written as
-//!   raw kernel structs through `read(2)`/`write(2)` on the fd, so a frame costs one syscall and
-//!   no allocation. Error frames are switched on, decoded into a [`ControllerState`] (error
+//!   raw kernel structs through `recvmmsg(2)`/`sendmmsg(2)` on the fd, up to [`BATCH`] frames
+//!   a syscall and no allocation (under User-Mode Linux each syscall costs tens of µs). Error frames are switched on, decoded into a [`ControllerState`] (error
 //!   active, error passive, bus-off) and handed to the caller as `Frame::error` values.
 //! - [`Poller`]: waits on several sockets with a sub-millisecond timeout (`ppoll(2)` with a
 //!   timespec). socketcan's `read_frame_timeout` rounds to whole milliseconds and a zero read
@@ -22,4 +22,4 @@ mod socket;
 
 pub use errframe::{ControllerState, ErrorReport};
 pub use poll::Poller;
-pub use socket::{CanLinux, CanStats, OpenError};
+pub use socket::{BATCH, CanLinux, CanStats, OpenError};

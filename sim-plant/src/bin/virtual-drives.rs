@@ -1,6 +1,10 @@
 //! `virtual-drives`: one CiA 402 servo drive ([`canopen::drive::VirtualDrive`]) per joint of a
 //! sim-plant scenario, served on SocketCAN, with the plant physics stepped in real time at
-//! 1 kHz on absolute CLOCK_MONOTONIC deadlines.
+//! 1 kHz (CLOCK_MONOTONIC).
+//!
+//! The plant steps on its own 1 ms grid; the torque a drive applies at a SYNC is held over the
+//! following steps. (Stepping right after each SYNC put the step between the TPDOs and the
+//! master's read under UML and made answers later.)
 //!
 //! Wiring: joint `i` is node `i + 1`; joints are split evenly over the interfaces (default
 //! `vcan0` for up to three joints, `vcan0,vcan1` above: nodes 1-3 and 4-6 for six joints).
@@ -339,7 +343,11 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
         {
             break;
         }
-        let late = now.micros_since(next_step);
+        let late = if now >= next_step {
+            now.micros_since(next_step)
+        } else {
+            0
+        };
         stats.max_late_us = stats.max_late_us.max(late);
         if late > 1000 {
             stats.late_steps += 1;

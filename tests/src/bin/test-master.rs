@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 
-use can_linux::{CanLinux, Poller, clock};
+use can_linux::{BATCH, CanLinux, Poller, clock};
 use canopen::bus::CanBus;
 use canopen::cia301::{Address, CobKind, Expedited, NodeId, SYNC_ID, SdoResponse, classify};
 use canopen::cia402::State;
@@ -184,15 +184,24 @@ impl Rig {
         (0, 0)
     }
 
+    /// Sends what the masters queued, one `sendmmsg` per bus.
     fn flush(&mut self) -> Res<()> {
         for bus in &mut self.buses {
+            let mut batch = [Frame::error(0, &[]); BATCH];
+            let mut k = 0;
             while let Some(f) = bus.master.poll_transmit() {
-                send(&mut bus.can, &f)?;
                 if f.id() == SYNC_ID {
                     bus.syncs_sent += 1;
                     bus.answered = 0;
                 }
+                batch[k] = f;
+                k += 1;
+                if k == BATCH {
+                    send_all(&mut bus.can, &batch)?;
+                    k = 0;
+                }
             }
+            send_all(&mut bus.can, &batch[..k])?;
         }
         Ok(())
     }
@@ -362,15 +371,22 @@ impl Rig {
 }
 
 fn send(can: &mut CanLinux, f: &Frame) -> Res<()> {
-    // A full queue on vcan means the reader is stalled: retry briefly, then give up.
+    send_all(can, std::slice::from_ref(f))
+}
+
+/// Sends every frame; a full queue on vcan means the reader is stalled: retry briefly.
+fn send_all(can: &mut CanLinux, mut frames: &[Frame]) -> Res<()> {
     for _ in 0..100 {
-        match can.send(f) {
-            Ok(()) => return Ok(()),
+        if frames.is_empty() {
+            return Ok(());
+        }
+        match can.send_batch(frames) {
+            Ok(n) => frames = &frames[n..],
             Err(canopen::bus::BusError::WouldBlock) => std::thread::yield_now(),
-            Err(e) => return Err(format!("send {f:?} on {}: {e}", can.iface())),
+            Err(e) => return Err(format!("send {:?} on {}: {e}", frames[0], can.iface())),
         }
     }
-    Err(format!("send {f:?} on {}: queue stayed full", can.iface()))
+    Err(format!("send on {}: queue stayed full", can.iface()))
 }
 
 fn spawn_drives(args: &Args, extra: &[String], trace: &Path) -> Res<Child> {
@@ -388,7 +404,8 @@ fn spawn_drives(args: &Args, extra: &[String], trace: &Path) -> Res<Child> {
         .stderr(Stdio::inherit());
     if let Some(p) = args.rt_priority {
         // The same priority: under SCHED_FIFO a woken peer of equal priority waits until the
-        // running process blocks, so each side sends its whole batch before the other reads.
+        // running process blocks, so each side sends its whole batch before the other reads
+        // (measured: one below the master made answers later, 93 % of cycles on time).
         c.arg("--rt-priority").arg(p.to_string());
     }
     c.spawn()
