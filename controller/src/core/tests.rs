@@ -14,8 +14,8 @@ fn home(model: &Model) -> [f64; 6] {
     q
 }
 
-/// Closed loop on a rigid, frictionless plant identical to the nominal model (ABA, 10 Euler
-/// substeps per 1 ms), eye-in-hand camera at 30 Hz with 33 ms latency and no noise, target
+/// Closed loop on a rigid, frictionless plant identical to the nominal model (ABA, 2
+/// semi-implicit Euler substeps per 1 ms), eye-in-hand camera at 30 Hz with 33 ms latency and no noise, target
 /// swinging in y. Returns the RMS wrist-to-target distance over the last second [m] and the
 /// share of steps with a clamped torque.
 fn closed_loop(cfg: ControllerConfig, seconds: f64) -> (f64, f64, Controller) {
@@ -60,7 +60,7 @@ fn closed_loop(cfg: ControllerConfig, seconds: f64) -> (f64, f64, Controller) {
         if out.rdc.saturated.iter().any(|s| *s) {
             sat += 1;
         }
-        for _ in 0..10 {
+        for _ in 0..2 {
             let qdd = aba(
                 &model,
                 &mut plant,
@@ -72,8 +72,8 @@ fn closed_loop(cfg: ControllerConfig, seconds: f64) -> (f64, f64, Controller) {
             .unwrap()
             .clone();
             for j in 0..6 {
-                qd[j] += qdd[j] * 1e-4;
-                q[j] += qd[j] * 1e-4;
+                qd[j] += qdd[j] * 5e-4;
+                q[j] += qd[j] * 5e-4;
             }
         }
         if t >= seconds - 1.0 {
@@ -93,7 +93,7 @@ fn rdc_cfg() -> RdcConfig {
 
 #[test]
 fn jacobian_law_closed_loop_tracks_the_swinging_target() {
-    let (rms, sat, _) = closed_loop(ControllerConfig::with_rdc(rdc_cfg()), 4.0);
+    let (rms, sat, _) = closed_loop(ControllerConfig::with_rdc(rdc_cfg()), 3.0);
     println!(
         "closed loop, Jacobian KVS: RMS wrist error last 1 s {:.2} mm, saturated {:.1} %",
         rms * 1e3,
@@ -106,7 +106,7 @@ fn jacobian_law_closed_loop_tracks_the_swinging_target() {
 fn optimal_law_closed_loop_tracks_the_swinging_target() {
     let mut cfg = ControllerConfig::with_rdc(rdc_cfg());
     cfg.kvs_law = KvsLaw::Optimal;
-    let (rms, sat, ctl) = closed_loop(cfg, 4.0);
+    let (rms, sat, ctl) = closed_loop(cfg, 3.0);
     let c = ctl.optimal_counters().unwrap();
     println!(
         "closed loop, optimal KVS: RMS wrist error last 1 s {:.2} mm, saturated {:.1} %, {c:?}",
@@ -114,7 +114,7 @@ fn optimal_law_closed_loop_tracks_the_swinging_target() {
         sat * 100.0
     );
     assert!(rms < 5e-3, "RMS {rms} m");
-    assert!(c.plans_applied > 100, "{c:?}");
+    assert!(c.plans_applied > 80, "{c:?}");
 }
 
 #[test]

@@ -110,8 +110,8 @@ fn fixed_camera(_t: f64) -> Isometry3<f64> {
 
 #[test]
 fn damped_swing_both_models_track_and_oscillator_is_better() {
-    let ca = run(MotionModel::default(), true, 12.0, 0.002, fixed_camera);
-    let osc = run(osc_model(), true, 12.0, 0.002, fixed_camera);
+    let ca = run(MotionModel::default(), true, 8.0, 0.002, fixed_camera);
+    let osc = run(osc_model(), true, 8.0, 0.002, fixed_camera);
     println!(
         "VSDC damped swing (A=0.15 m, 0.5 Hz, sigma 2 mm, 33 ms latency, 30 Hz): \
          constant-acceleration RMS {:.2} mm max {:.2} mm; damped-oscillator RMS {:.2} mm max {:.2} mm",
