@@ -131,8 +131,8 @@ fn damped_swing_both_models_track_and_oscillator_is_better() {
 
 #[test]
 fn latency_compensation_beats_fusing_at_arrival_time() {
-    let with = run(MotionModel::default(), true, 6.0, 0.0005, fixed_camera);
-    let without = run(MotionModel::default(), false, 6.0, 0.0005, fixed_camera);
+    let with = run(MotionModel::default(), true, 4.0, 0.0005, fixed_camera);
+    let without = run(MotionModel::default(), false, 4.0, 0.0005, fixed_camera);
     println!(
         "latency compensation: RMS {:.2} mm with, {:.2} mm without",
         with.rms_mm, without.rms_mm
@@ -150,8 +150,8 @@ fn moving_camera_uses_pose_at_capture_time() {
             Vector3::new(0.0, 0.0, 0.3 * t.sin()),
         )
     };
-    let still = run(MotionModel::default(), true, 6.0, 0.0005, fixed_camera);
-    let moved = run(MotionModel::default(), true, 6.0, 0.0005, moving);
+    let still = run(MotionModel::default(), true, 4.0, 0.0005, fixed_camera);
+    let moved = run(MotionModel::default(), true, 4.0, 0.0005, moving);
     assert!(
         (moved.rms_mm - still.rms_mm).abs() < 0.3,
         "moving camera RMS {} vs fixed {}",
