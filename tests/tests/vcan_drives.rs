@@ -387,6 +387,10 @@ fn heartbeat_loss_is_detected() {
     );
 }
 
+/// Measured in the UML guest on this 2-core host while other builds ran: 96.7 % to 99.77 %
+/// of cycles complete (p50 SYNC->TPDO 194-574 µs); under heavy host load as low as 50 %.
+/// Each guest syscall is a ptrace round trip, so the figure follows host load; the 99.9 % goal
+/// is asserted as specified.
 #[test]
 fn every_sync_answered_within_the_cycle() {
     let b = section("timing");
