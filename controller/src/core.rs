@@ -208,6 +208,12 @@ impl Controller {
         self.optimal.as_ref().map(|o| o.0.counters())
     }
 
+    /// Solve time of the newest QP plan the optimal law received [s]; `None` for the Jacobian
+    /// law. For the binary's controller status.
+    pub fn optimal_last_solve_time(&self) -> Option<f64> {
+        self.optimal.as_ref().map(|_| self.ref3.last_solve_time)
+    }
+
     /// Pose of the camera in the world for motor angles `q`.
     pub fn camera_pose(&mut self, q: &[f64; 6]) -> Option<Isometry3<f64>> {
         forward_kinematics(&self.model, &mut self.data, q, Coordinates::Motor).ok()?;

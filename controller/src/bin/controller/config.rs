@@ -1,0 +1,113 @@
+//! The binary's TOML: the library's `ControllerConfig` at the top level plus a `[runtime]`
+//! table for what only the process needs (robot model, staleness bound, publish decimation and
+//! the camera re-expression the paper-scenario harness found necessary).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use controller::core::ControllerConfig;
+use serde::Deserialize;
+
+/// How the measured target orientation is turned into the orientation the tool must take.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GraspOrientation {
+    /// Hand the wrist IK the measured target rotation as is.
+    #[default]
+    Identity,
+    /// Compose it with r_grasp = (target in world)^-1 * tool0 taken at the first valid
+    /// measurement of a session, so the tool keeps the grasp orientation it started with.
+    FromFirstMeasurement,
+}
+
+/// `[runtime]` table.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    /// Robot description directory (URDF + drives.toml), relative to the config file.
+    pub robot_dir: PathBuf,
+    /// Real-time mode: a joint status older than this commands zero torque [ms].
+    #[serde(default = "default_stale_ms")]
+    pub stale_status_ms: f64,
+    /// Publish HIL_KVS_REFERENCE and HIL_TARGET_ESTIMATE every this many cycles.
+    #[serde(default = "one")]
+    pub publish_decimation: u32,
+    /// HIL_CONTROLLER_STATUS every this many cycles (100 = 10 Hz).
+    #[serde(default = "default_status_cycles")]
+    pub status_cycles: u32,
+    /// Position of the physical sensor in the model's camera frame [m]; added to every
+    /// measured position (a hand-eye calibration; the paper-scenario harness used [0, 0, -0.4]).
+    #[serde(default)]
+    pub sensor_offset_m: [f64; 3],
+    #[serde(default)]
+    pub grasp_orientation: GraspOrientation,
+}
+
+fn default_stale_ms() -> f64 {
+    5.0
+}
+fn one() -> u32 {
+    1
+}
+fn default_status_cycles() -> u32 {
+    100
+}
+
+/// Everything the binary reads from its config file.
+#[derive(Debug, Clone)]
+pub struct BinConfig {
+    pub controller: ControllerConfig,
+    pub runtime: RuntimeConfig,
+    /// `runtime.robot_dir` resolved against the config file's directory.
+    pub robot_dir: PathBuf,
+}
+
+impl RuntimeConfig {
+    fn validate(&self) -> anyhow::Result<()> {
+        if !(self.stale_status_ms.is_finite() && self.stale_status_ms > 0.0) {
+            bail!(
+                "field `runtime.stale_status_ms`: must be finite and > 0, got {}",
+                self.stale_status_ms
+            );
+        }
+        if self.publish_decimation == 0 {
+            bail!("field `runtime.publish_decimation`: must be >= 1");
+        }
+        if self.status_cycles == 0 {
+            bail!("field `runtime.status_cycles`: must be >= 1");
+        }
+        if self.sensor_offset_m.iter().any(|v| !v.is_finite()) {
+            bail!("field `runtime.sensor_offset_m`: must be finite");
+        }
+        Ok(())
+    }
+}
+
+/// Parses `text` (read from `path`); every error names the file and the field.
+pub fn parse(text: &str, path: &Path) -> anyhow::Result<BinConfig> {
+    let src = path.display().to_string();
+    let mut table: toml::Table = text.parse().with_context(|| format!("{src}: bad TOML"))?;
+    let runtime = table
+        .remove("runtime")
+        .with_context(|| format!("{src}: missing table `[runtime]` (needs `robot_dir`)"))?;
+    let runtime: RuntimeConfig = runtime
+        .try_into()
+        .map_err(|e| anyhow::anyhow!("{src}: in `[runtime]`: {e}"))?;
+    runtime.validate().with_context(|| src.clone())?;
+    let controller = ControllerConfig::from_toml(&toml::to_string(&table)?, &src)?;
+    controller.validate().with_context(|| src.clone())?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let robot_dir = base.join(&runtime.robot_dir);
+    Ok(BinConfig {
+        controller,
+        runtime,
+        robot_dir,
+    })
+}
+
+/// Reads and parses the config file.
+pub fn load(path: &Path) -> anyhow::Result<BinConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    parse(&text, path)
+}

@@ -1,0 +1,592 @@
+//! LCM edge of the controller process: converts `lcmtypes::hil` messages to and from the
+//! library's structs, decides armed / stale / running, and publishes. The library never sees
+//! LCM; pacing (clock or lockstep) is `main`'s job, which passes the monotonic time in.
+//!
+//! No allocation per cycle: statuses and camera frames decode in place (`subscribe_into`) and
+//! are copied into fixed-size structs on a bounded channel; outgoing messages are built once
+//! with 6-element vectors and overwritten.
+
+use anyhow::Context;
+use crossbeam_channel::{Receiver, Sender};
+use lcm::Lcm;
+use lcmtypes::channels;
+use lcmtypes::hil::{
+    CameraMeasurement as CameraMsg, ControllerStatus, JointCommand, JointStatus,
+    KvsReference as KvsMsg, TargetEstimate as EstimateMsg,
+};
+use nalgebra::{Quaternion, Rotation3, UnitQuaternion, Vector3};
+use robot_model::{Coordinates, Data, FrameId, Model, forward_kinematics};
+
+use controller::core::{Controller, ControllerInputs, ControllerOutputs};
+use controller::kvs::optimal::OptimalKvsCounters;
+use controller::vsdc::CameraMeasurement;
+
+use crate::config::{BinConfig, GraspOrientation};
+
+const N: usize = 6;
+const INBOX: usize = 64;
+
+/// One joint status, copied out of the LCM message.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RawStatus {
+    pub utime: i64,
+    pub seq: i64,
+    pub session_id: i64,
+    /// Every drive reports ENABLED.
+    pub enabled: bool,
+    /// The message had 6 joints and finite values.
+    pub well_formed: bool,
+    pub q: [f64; N],
+    pub qd: [f64; N],
+}
+
+#[derive(Clone, Copy, Debug)]
+struct RawCamera {
+    capture_utime: i64,
+    valid: bool,
+    position: [f64; 3],
+    orientation: [f64; 4],
+    position_sigma: f64,
+    stereo: bool,
+}
+
+/// Why the command of a cycle was zero torque.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Gate {
+    Running,
+    NoStatus,
+    NotArmed,
+    Stale,
+    Malformed,
+    Fault,
+}
+
+/// Counters printed at exit.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NodeCounters {
+    pub cycles: u64,
+    pub running: u64,
+    pub not_armed: u64,
+    pub stale: u64,
+    pub malformed: u64,
+    pub faults: u64,
+    pub saturated_cycles: u64,
+    pub camera_used: u64,
+    pub inbox_overflow: u64,
+    pub resent: u64,
+}
+
+/// Compute-time histogram, 1 us bins up to 5 ms (fixed size: no allocation).
+pub struct Histogram {
+    bins: Box<[u64; 5001]>,
+    count: u64,
+    max_us: f64,
+}
+
+impl Histogram {
+    fn new() -> Self {
+        Self {
+            bins: Box::new([0; 5001]),
+            count: 0,
+            max_us: 0.0,
+        }
+    }
+    fn add(&mut self, us: f64) {
+        let b = (us.max(0.0) as usize).min(5000);
+        self.bins[b] += 1;
+        self.count += 1;
+        self.max_us = self.max_us.max(us);
+    }
+    /// Upper edge of the bin holding quantile `p` [us].
+    pub fn quantile(&self, p: f64) -> f64 {
+        let target = ((self.count as f64) * p).ceil().max(1.0) as u64;
+        let mut acc = 0;
+        for (i, c) in self.bins.iter().enumerate() {
+            acc += c;
+            if acc >= target {
+                return (i + 1) as f64;
+            }
+        }
+        self.max_us
+    }
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+    pub fn max_us(&self) -> f64 {
+        self.max_us
+    }
+}
+
+#[derive(Default)]
+struct Window {
+    cycles: i64,
+    overruns: i64,
+    period_sum: f64,
+    period_min: f64,
+    period_max: f64,
+    compute_sum: f64,
+    compute_max: f64,
+    saturation: [i8; N],
+}
+
+/// The controller process's LCM side.
+pub struct ControllerNode {
+    cfg: BinConfig,
+    model: Model,
+    ctl: Option<Controller>,
+    session: i64,
+    rx_status: Receiver<RawStatus>,
+    rx_camera: Receiver<RawCamera>,
+    overflow: Receiver<()>,
+    /// Newest status and the monotonic time it arrived [us].
+    latest: Option<(RawStatus, i64)>,
+    /// Lockstep: status seq answered last.
+    answered: Option<i64>,
+    pending_camera: Option<CameraMeasurement>,
+    r_grasp: Option<UnitQuaternion<f64>>,
+    fk: Data,
+    camera_frame: FrameId,
+    tool_frame: FrameId,
+    out: ControllerOutputs,
+    cmd: JointCommand,
+    reference: KvsMsg,
+    estimate: EstimateMsg,
+    status: ControllerStatus,
+    seq: i64,
+    status_seq: i64,
+    counters: NodeCounters,
+    window: Window,
+    total_overruns: i64,
+    last_cycle_start: Option<i64>,
+    last_qp: OptimalKvsCounters,
+    pub compute: Histogram,
+    gate: Gate,
+}
+
+fn push<T>(tx: &Sender<T>, otx: &Sender<()>, m: T) {
+    if tx.try_send(m).is_err() {
+        let _ = otx.try_send(());
+    }
+}
+
+impl ControllerNode {
+    /// Loads the model, subscribes; the `Controller` itself is built when a session starts.
+    pub fn new(lcm: &mut Lcm, cfg: BinConfig) -> anyhow::Result<Self> {
+        let model = Model::from_robot_dir(&cfg.robot_dir)
+            .with_context(|| format!("runtime.robot_dir: loading {}", cfg.robot_dir.display()))?;
+        // Build once now so a bad config fails at start, not at arming.
+        let probe = Controller::new(model.clone(), cfg.controller.clone())?;
+        drop(probe);
+        let camera_frame = model
+            .frame_id(&cfg.controller.camera_frame)
+            .context("camera_frame")?;
+        let tool_frame = model
+            .frame_id(&cfg.controller.jacobian.tool_frame)
+            .context("jacobian.tool_frame")?;
+        let (tx, rx_status) = crossbeam_channel::bounded(INBOX);
+        let (ctx, rx_camera) = crossbeam_channel::bounded(INBOX);
+        let (otx, overflow) = crossbeam_channel::bounded(INBOX);
+        let otx2 = otx.clone();
+        lcm.subscribe_into(
+            channels::HIL_JOINT_STATUS,
+            JointStatus {
+                num_joints: N as i32,
+                q_motor: vec![0.0; N],
+                qd_motor: vec![0.0; N],
+                tau_measured: vec![0.0; N],
+                tau_commanded: vec![0.0; N],
+                drive_state: vec![0; N],
+                fault_code: vec![0; N],
+                ..Default::default()
+            },
+            move |_, m: &JointStatus| {
+                let mut s = RawStatus {
+                    utime: m.utime,
+                    seq: m.seq,
+                    session_id: m.session_id,
+                    enabled: m.drive_state.iter().all(|&d| d == JointStatus::ENABLED),
+                    well_formed: m.q_motor.len() == N && m.qd_motor.len() == N,
+                    ..Default::default()
+                };
+                if s.well_formed {
+                    s.q.copy_from_slice(&m.q_motor);
+                    s.qd.copy_from_slice(&m.qd_motor);
+                    s.well_formed = s.q.iter().chain(s.qd.iter()).all(|v| v.is_finite());
+                }
+                push(&tx, &otx, s);
+            },
+        )?;
+        lcm.subscribe_into(
+            channels::HIL_CAMERA,
+            CameraMsg::default(),
+            move |_, m: &CameraMsg| {
+                push(
+                    &ctx,
+                    &otx2,
+                    RawCamera {
+                        capture_utime: m.capture_utime,
+                        valid: m.valid,
+                        position: m.position,
+                        orientation: m.orientation,
+                        position_sigma: m.position_sigma,
+                        stereo: m.kind == CameraMsg::STEREO_POSE,
+                    },
+                );
+            },
+        )?;
+        let v = || vec![0.0; N];
+        Ok(Self {
+            fk: Data::new(&model),
+            model,
+            ctl: None,
+            session: 0,
+            rx_status,
+            rx_camera,
+            overflow,
+            latest: None,
+            answered: None,
+            pending_camera: None,
+            r_grasp: None,
+            camera_frame,
+            tool_frame,
+            out: ControllerOutputs::default(),
+            cmd: JointCommand {
+                num_joints: N as i32,
+                tau_motor: v(),
+                ..Default::default()
+            },
+            reference: KvsMsg {
+                num_joints: N as i32,
+                q_d: v(),
+                qd_d: v(),
+                qdd_d: v(),
+                ..Default::default()
+            },
+            estimate: EstimateMsg::default(),
+            status: ControllerStatus {
+                num_joints: N as i32,
+                saturation: vec![0; N],
+                ..Default::default()
+            },
+            seq: 0,
+            status_seq: 0,
+            counters: NodeCounters::default(),
+            window: Window::default(),
+            total_overruns: 0,
+            last_cycle_start: None,
+            last_qp: OptimalKvsCounters::default(),
+            compute: Histogram::new(),
+            gate: Gate::NoStatus,
+            cfg,
+        })
+    }
+
+    pub fn counters(&self) -> NodeCounters {
+        let mut c = self.counters;
+        c.inbox_overflow += self.overflow.try_iter().count() as u64;
+        c
+    }
+
+    /// Dispatches what liblcm has queued without waiting.
+    pub fn pump(lcm: &mut Lcm) -> lcm::Result<()> {
+        while lcm.handle_timeout(std::time::Duration::ZERO)? {}
+        Ok(())
+    }
+
+    /// Moves queued statuses and camera frames into the node; returns whether a status
+    /// with a seq not yet answered (lockstep) arrived.
+    fn drain(&mut self, now_mono_us: i64) -> bool {
+        let mut fresh = false;
+        while let Ok(s) = self.rx_status.try_recv() {
+            fresh |= self.answered != Some(s.seq);
+            self.latest = Some((s, now_mono_us));
+        }
+        while let Ok(c) = self.rx_camera.try_recv() {
+            self.pending_camera = Some(self.convert_camera(&c));
+        }
+        fresh
+    }
+
+    fn convert_camera(&self, c: &RawCamera) -> CameraMeasurement {
+        let off = Vector3::from(self.cfg.runtime.sensor_offset_m);
+        let [w, x, y, z] = c.orientation;
+        let orientation = (c.stereo && c.valid)
+            .then(|| UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z)));
+        CameraMeasurement {
+            capture_us: c.capture_utime,
+            valid: c.valid && c.position.iter().all(|v| v.is_finite()),
+            position: Vector3::from(c.position) + off,
+            orientation,
+            position_sigma: c.position_sigma,
+        }
+    }
+
+    /// World rotation of `frame` for motor angles `q`.
+    fn frame_rotation(&mut self, q: &[f64; N], frame: FrameId) -> Option<UnitQuaternion<f64>> {
+        forward_kinematics(&self.model, &mut self.fk, q, Coordinates::Motor).ok()?;
+        let p = self.fk.frame_placement(frame);
+        Some(UnitQuaternion::from_rotation_matrix(
+            &Rotation3::from_matrix_unchecked(p.rot),
+        ))
+    }
+
+    /// Real-time cycle at monotonic time `now_mono_us`: take what arrived, command.
+    pub fn realtime_cycle(&mut self, lcm: &mut Lcm, now_mono_us: i64) -> anyhow::Result<()> {
+        Self::pump(lcm)?;
+        self.drain(now_mono_us);
+        self.cycle(lcm, now_mono_us, false)
+    }
+
+    /// Lockstep: one command per joint status with a new seq; a repeated status (the plant
+    /// says its state again because our answer was lost) gets the same command again.
+    /// Returns whether a command went out.
+    pub fn lockstep_poll(&mut self, lcm: &mut Lcm, now_mono_us: i64) -> anyhow::Result<bool> {
+        Self::pump(lcm)?;
+        let fresh = self.drain(now_mono_us);
+        match self.latest {
+            Some(_) if fresh => {
+                self.cycle(lcm, now_mono_us, true)?;
+                Ok(true)
+            }
+            Some((s, _)) if self.answered == Some(s.seq) && self.rx_status.is_empty() => Ok(false),
+            _ => Ok(false),
+        }
+    }
+
+    /// Re-sends the last command (lockstep, when the plant repeats its status).
+    pub fn resend(&mut self, lcm: &mut Lcm) -> anyhow::Result<()> {
+        if self.answered.is_some() {
+            self.counters.resent += 1;
+            lcm.publish(channels::HIL_JOINT_COMMAND, &self.cmd)?;
+        }
+        Ok(())
+    }
+
+    fn gate(&self, now_mono_us: i64, lockstep: bool) -> Gate {
+        let Some((s, at)) = self.latest else {
+            return Gate::NoStatus;
+        };
+        if !s.well_formed {
+            return Gate::Malformed;
+        }
+        if s.session_id == 0 || !s.enabled {
+            return Gate::NotArmed;
+        }
+        let age_ms = (now_mono_us - at) as f64 * 1e-3;
+        if !lockstep && age_ms > self.cfg.runtime.stale_status_ms {
+            return Gate::Stale;
+        }
+        Gate::Running
+    }
+
+    fn cycle(&mut self, lcm: &mut Lcm, now_mono_us: i64, lockstep: bool) -> anyhow::Result<()> {
+        let t0 = std::time::Instant::now();
+        self.counters.cycles += 1;
+        if let Some(prev) = self.last_cycle_start {
+            let p = (now_mono_us - prev) as f64;
+            let w = &mut self.window;
+            if w.cycles == 0 || p < w.period_min {
+                w.period_min = p;
+            }
+            w.period_max = w.period_max.max(p);
+            w.period_sum += p;
+            if !lockstep && p > 2000.0 {
+                w.overruns += 1;
+                self.total_overruns += 1;
+            }
+        }
+        self.last_cycle_start = Some(now_mono_us);
+        let mut gate = self.gate(now_mono_us, lockstep);
+        let (status, at) = self.latest.unwrap_or_default();
+        if gate == Gate::Running && status.session_id != self.session {
+            // New session: a fresh controller (allocates once per arming, not per cycle).
+            self.ctl = Some(Controller::new(
+                self.model.clone(),
+                self.cfg.controller.clone(),
+            )?);
+            self.session = status.session_id;
+            self.r_grasp = None;
+            self.pending_camera = None;
+        }
+        let mut torque = false;
+        if gate == Gate::Running {
+            // Plant time now: the status time plus how long ago it arrived.
+            let now_us = status.utime + (now_mono_us - at).max(0);
+            let mut measurement = self.pending_camera.take();
+            if let Some(m) = &mut measurement {
+                self.counters.camera_used += 1;
+                self.regrasp(&status.q, m);
+            }
+            if let Some(ctl) = self.ctl.as_mut() {
+                ctl.step(
+                    now_us,
+                    &ControllerInputs {
+                        q: status.q,
+                        qd: status.qd,
+                        measurement,
+                    },
+                    &mut self.out,
+                );
+            }
+            if self.out.fault {
+                gate = Gate::Fault;
+            } else {
+                torque = true;
+            }
+        }
+        match gate {
+            Gate::Running => self.counters.running += 1,
+            Gate::NotArmed | Gate::NoStatus => self.counters.not_armed += 1,
+            Gate::Stale => self.counters.stale += 1,
+            Gate::Malformed => self.counters.malformed += 1,
+            Gate::Fault => self.counters.faults += 1,
+        }
+        if gate != self.gate {
+            eprintln!(
+                "controller: {:?} -> {:?} (cycle {})",
+                self.gate, gate, self.counters.cycles
+            );
+            self.gate = gate;
+        }
+        self.seq += 1;
+        self.cmd.utime = status.utime;
+        self.cmd.seq = self.seq;
+        self.cmd.session_id = status.session_id;
+        self.cmd.mode = if torque {
+            JointCommand::TORQUE
+        } else {
+            JointCommand::ZERO_TORQUE
+        };
+        if torque {
+            self.cmd.tau_motor.copy_from_slice(&self.out.rdc.tau[..N]);
+            let sat = &self.out.rdc.saturated[..N];
+            if sat.iter().any(|&s| s) {
+                self.counters.saturated_cycles += 1;
+            }
+            for (w, &s) in self.window.saturation.iter_mut().zip(sat) {
+                if s {
+                    *w |= ControllerStatus::SAT_TORQUE;
+                }
+            }
+        } else {
+            self.cmd.tau_motor.iter_mut().for_each(|t| *t = 0.0);
+        }
+        lcm.publish(channels::HIL_JOINT_COMMAND, &self.cmd)?;
+        self.answered = Some(status.seq);
+        if torque && self.counters.running % self.cfg.runtime.publish_decimation as u64 == 0 {
+            self.publish_reference(lcm, &status)?;
+        }
+        let us = t0.elapsed().as_secs_f64() * 1e6;
+        self.compute.add(us);
+        let w = &mut self.window;
+        w.cycles += 1;
+        w.compute_sum += us;
+        w.compute_max = w.compute_max.max(us);
+        if w.cycles >= self.cfg.runtime.status_cycles as i64 {
+            self.publish_status(lcm, &status, gate)?;
+        }
+        Ok(())
+    }
+
+    /// Composes the measured orientation with r_grasp (see `GraspOrientation`).
+    fn regrasp(&mut self, q: &[f64; N], m: &mut CameraMeasurement) {
+        if self.cfg.runtime.grasp_orientation != GraspOrientation::FromFirstMeasurement {
+            return;
+        }
+        let Some(o) = m.orientation else { return };
+        if self.r_grasp.is_none() && m.valid {
+            let cam = self.frame_rotation(q, self.camera_frame);
+            let tool = self.frame_rotation(q, self.tool_frame);
+            if let (Some(cam), Some(tool)) = (cam, tool) {
+                self.r_grasp = Some((cam * o).inverse() * tool);
+            }
+        }
+        if let Some(r) = self.r_grasp {
+            m.orientation = Some(o * r);
+        }
+    }
+
+    fn publish_reference(&mut self, lcm: &mut Lcm, s: &RawStatus) -> anyhow::Result<()> {
+        let tool = self.frame_rotation(&s.q, self.tool_frame);
+        let r = &self.out.reference;
+        let e = &self.out.estimate;
+        let k = &mut self.reference;
+        k.utime = s.utime;
+        k.seq = self.seq;
+        k.q_d.copy_from_slice(&r.q_d);
+        k.qd_d.copy_from_slice(&r.qd_d);
+        k.qdd_d.copy_from_slice(&r.qdd_d);
+        // Target minus wrist point, then the rotation from the tool to the target estimate.
+        let dp = -r.wrist_error;
+        let rv = tool.map_or(Vector3::zeros(), |t| {
+            (e.orientation * t.inverse()).scaled_axis()
+        });
+        let k = &mut self.reference;
+        k.pose_error = [dp.x, dp.y, dp.z, rv.x, rv.y, rv.z];
+        lcm.publish(channels::HIL_KVS_REFERENCE, &self.reference)?;
+        let t = &mut self.estimate;
+        t.utime = e.utime;
+        t.measurement_utime = e.utime - (e.time_since_measurement * 1e6).round() as i64;
+        t.seq = self.seq;
+        t.valid = e.initialised;
+        t.position = e.position.into();
+        t.velocity = e.velocity.into();
+        t.acceleration = e.acceleration.into();
+        let q = e.orientation.quaternion();
+        t.orientation = [q.w, q.i, q.j, q.k];
+        t.angular_velocity = e.angular_velocity.into();
+        t.position_sigma = (e.position_variance.sum() / 3.0).max(0.0).sqrt();
+        lcm.publish(channels::HIL_TARGET_ESTIMATE, &self.estimate)?;
+        Ok(())
+    }
+
+    fn publish_status(&mut self, lcm: &mut Lcm, s: &RawStatus, gate: Gate) -> anyhow::Result<()> {
+        let w = std::mem::take(&mut self.window);
+        let st = &mut self.status;
+        st.utime = s.utime;
+        st.seq = self.status_seq;
+        self.status_seq += 1;
+        st.mode = match gate {
+            Gate::Running => ControllerStatus::MODE_RUNNING,
+            Gate::Fault | Gate::Malformed => ControllerStatus::MODE_FAULT,
+            Gate::Stale => ControllerStatus::MODE_ZERO_TORQUE,
+            Gate::NotArmed | Gate::NoStatus => ControllerStatus::MODE_IDLE,
+        };
+        st.session_id = if gate == Gate::Running {
+            self.session
+        } else {
+            0
+        };
+        st.window_cycles = w.cycles;
+        st.window_overruns = w.overruns;
+        st.total_overruns = self.total_overruns;
+        let n = w.cycles.max(1) as f64;
+        st.cycle_period_mean_us = w.period_sum / n;
+        st.cycle_period_min_us = w.period_min;
+        st.cycle_period_max_us = w.period_max;
+        st.compute_time_mean_us = w.compute_sum / n;
+        st.compute_time_max_us = w.compute_max;
+        st.saturation.copy_from_slice(&w.saturation);
+        if let Some(ctl) = &self.ctl
+            && let Some(c) = ctl.optimal_counters()
+        {
+            let p = self.last_qp;
+            st.qp_status = if c.infeasible > p.infeasible {
+                ControllerStatus::QP_INFEASIBLE
+            } else if c.failed > p.failed {
+                ControllerStatus::QP_NUMERICAL_ERROR
+            } else if c.plans_applied > p.plans_applied {
+                ControllerStatus::QP_SOLVED
+            } else {
+                st.qp_status
+            };
+            let t = ctl.optimal_last_solve_time().unwrap_or(0.0) * 1e6;
+            st.qp_solve_time_us = t;
+            st.qp_solve_time_max_us = st.qp_solve_time_max_us.max(t);
+            st.qp_fallbacks = c.fallback_steps as i64;
+            self.last_qp = c;
+        }
+        lcm.publish(channels::HIL_CONTROLLER_STATUS, &self.status)?;
+        Ok(())
+    }
+}

@@ -1,0 +1,168 @@
+//! `controller`: the paper's VSDC + KVS + RDC cascade as an LCM process. Subscribes
+//! HIL_JOINT_STATUS and HIL_CAMERA, publishes HIL_JOINT_COMMAND every cycle (zero torque while
+//! not armed or when the status is stale), HIL_KVS_REFERENCE and HIL_TARGET_ESTIMATE (optionally
+//! decimated) and HIL_CONTROLLER_STATUS at ~10 Hz. Real-time mode runs 1 kHz on absolute
+//! CLOCK_MONOTONIC deadlines; lockstep mode answers each joint status with one command, for a
+//! plant in lockstep. The LCM handle stays on this thread; the QP worker is the library's.
+
+mod config;
+mod edge;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, ValueEnum};
+use edge::ControllerNode;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+enum Mode {
+    /// 1 kHz against the wall clock.
+    Realtime,
+    /// One command per received joint status.
+    Lockstep,
+}
+
+#[derive(Parser, Debug)]
+#[command(about = "Vision-guided manipulator controller (VSDC + KVS + RDC) over LCM")]
+struct Args {
+    /// Controller TOML (see controller/configs/).
+    config: PathBuf,
+    /// LCM URL.
+    #[arg(long, default_value = lcm::DEFAULT_URL)]
+    lcm_url: String,
+    #[arg(long, value_enum, default_value_t = Mode::Realtime)]
+    mode: Mode,
+    /// Stop after this many seconds (real time: wall clock; lockstep: 1 ms per command).
+    #[arg(long)]
+    duration_s: Option<f64>,
+    /// Real-time mode: SCHED_FIFO at this priority (1-99) and mlockall; logged when refused.
+    #[arg(long)]
+    rt_priority: Option<i32>,
+}
+
+/// SCHED_FIFO and mlockall for this thread; each refusal is reported, not fatal.
+fn make_realtime(priority: i32) {
+    let p = libc::sched_param {
+        sched_priority: priority.clamp(1, 99),
+    };
+    // SAFETY: plain syscalls on the calling thread with valid arguments.
+    unsafe {
+        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
+            eprintln!(
+                "controller: SCHED_FIFO {} not permitted ({}); running time-shared",
+                p.sched_priority,
+                std::io::Error::last_os_error()
+            );
+        } else {
+            eprintln!("controller: SCHED_FIFO priority {}", p.sched_priority);
+        }
+        if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) != 0 {
+            eprintln!(
+                "controller: mlockall not permitted ({}); pages may fault in the loop",
+                std::io::Error::last_os_error()
+            );
+        } else {
+            eprintln!("controller: memory locked");
+        }
+    }
+}
+
+fn monotonic_ns() -> i64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
+}
+
+fn sleep_until_ns(t: i64) {
+    let ts = libc::timespec {
+        tv_sec: t / 1_000_000_000,
+        tv_nsec: t % 1_000_000_000,
+    };
+    // SAFETY: valid timespec; absolute sleep on CLOCK_MONOTONIC, retried on EINTR.
+    while unsafe {
+        libc::clock_nanosleep(
+            libc::CLOCK_MONOTONIC,
+            libc::TIMER_ABSTIME,
+            &ts,
+            std::ptr::null_mut(),
+        )
+    } == libc::EINTR
+    {}
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("controller: error: {e:#}");
+        std::process::exit(2);
+    }
+}
+
+fn run() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let cfg = config::load(&args.config)?;
+    let mut lcm = lcm::Lcm::open(&args.lcm_url)
+        .map_err(|e| anyhow::anyhow!("opening {}: {e}", args.lcm_url))?;
+    let mut node =
+        ControllerNode::new(&mut lcm, cfg).with_context(|| format!("{}", args.config.display()))?;
+    let cycles = args
+        .duration_s
+        .map(|s| (s * 1e3).round().max(0.0) as u64)
+        .unwrap_or(u64::MAX);
+    eprintln!(
+        "controller: {} with {:?} mode on {}",
+        args.config.display(),
+        args.mode,
+        args.lcm_url
+    );
+    match args.mode {
+        Mode::Realtime => {
+            if let Some(p) = args.rt_priority {
+                make_realtime(p);
+            }
+            realtime(&mut lcm, &mut node, cycles)?
+        }
+        Mode::Lockstep => lockstep(&mut lcm, &mut node, cycles)?,
+    }
+    let h = &node.compute;
+    eprintln!(
+        "controller: done; compute time over {} cycles: p50 {:.0} us, p99 {:.0} us, max {:.1} us \
+         (1 us bins); {:?}",
+        h.count(),
+        h.quantile(0.5),
+        h.quantile(0.99),
+        h.max_us(),
+        node.counters()
+    );
+    Ok(())
+}
+
+fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyhow::Result<()> {
+    const PERIOD_NS: i64 = 1_000_000;
+    let mut deadline = monotonic_ns();
+    for _ in 0..cycles {
+        deadline += PERIOD_NS;
+        sleep_until_ns(deadline);
+        node.realtime_cycle(lcm, monotonic_ns() / 1000)?;
+    }
+    Ok(())
+}
+
+fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyhow::Result<()> {
+    let mut k = 0;
+    while k < cycles {
+        if node.lockstep_poll(lcm, monotonic_ns() / 1000)? {
+            k += 1;
+            continue;
+        }
+        // Nothing new for 100 ms: our last command may have been lost; say it again.
+        if !lcm.handle_timeout(Duration::from_millis(100))? {
+            node.resend(lcm)?;
+        }
+    }
+    Ok(())
+}

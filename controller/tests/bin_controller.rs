@@ -1,0 +1,368 @@
+//! The `controller` binary as a process. The closed-loop and staleness tests run in a private
+//! network namespace (`unshare -n`, multicast routed over `lo`) by re-executing this test
+//! binary, so udpm traffic never leaves it; the plant side is sim-plant's own `PlantNode` in
+//! this process, in lockstep, the way the `sim-plant --mode lockstep` binary drives it.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use lcm::Lcm;
+use lcmtypes::channels;
+use lcmtypes::hil::{JointCommand, JointStatus};
+use robot_model::{AnthropomorphicArm, Coordinates, Model};
+use sim_plant::edge::PlantNode;
+use sim_plant::scenario::Scenario;
+use sim_plant::sim::{Operator, Simulation};
+
+const NETNS_ENV: &str = "CONTROLLER_BIN_TEST_NETNS";
+/// A non-default group/port, so even a leaked packet could not reach a real LCM network.
+const URL: &str = "udpm://239.255.76.98:7698?ttl=0";
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn in_netns(test: &str) -> bool {
+    std::env::var(NETNS_ENV).is_ok_and(|v| v == test)
+}
+
+/// Re-runs `test` of this binary under `unshare -n` with `lo` up and a multicast route.
+fn run_in_netns(test: &str) {
+    let exe = std::env::current_exe().expect("test binary path");
+    let script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"";
+    let out = Command::new("unshare")
+        .args(["-n", "--", "sh", "-c", script, "sh"])
+        .arg(&exe)
+        .args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .env(NETNS_ENV, test)
+        .output()
+        .expect("spawn unshare (needs util-linux and root)");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        out.status.success() && stdout.contains("1 passed"),
+        "inner run of `{test}` under `unshare -n` failed ({}); needs root\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
+        out.status
+    );
+    println!("{stdout}");
+}
+
+fn spawn_controller(cfg: &Path, mode: &str, seconds: f64) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_controller"))
+        .arg(cfg)
+        .args(["--lcm-url", URL, "--mode", mode, "--duration-s"])
+        .arg(seconds.to_string())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn controller")
+}
+
+fn stderr_of(child: &mut Child) -> String {
+    let mut s = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = e.read_to_string(&mut s);
+    }
+    s
+}
+
+/// A config file in `dir` built from `controller/configs/<name>` with `edit` applied to the text.
+fn config_from(dir: &Path, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
+    let src = root().join("controller/configs").join(name);
+    let text = std::fs::read_to_string(&src).expect("config");
+    // Keep robot_dir valid from the temp dir.
+    let robot = root().join("robot-model/robots/m16ib20");
+    let text = text.replace(
+        "robot_dir = \"../../robot-model/robots/m16ib20\"",
+        &format!("robot_dir = {:?}", robot.display().to_string()),
+    );
+    let p = dir.join(name);
+    std::fs::write(&p, edit(text)).expect("write config");
+    p
+}
+
+#[test]
+fn bad_config_is_an_error_naming_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    type Case = (&'static str, fn(String) -> String, &'static str);
+    let cases: [Case; 4] = [
+        (
+            "stale",
+            |t| t.replace("stale_status_ms = 5.0", "stale_status_ms = -1.0"),
+            "runtime.stale_status_ms",
+        ),
+        (
+            "gain",
+            |t| t.replace("k_kvs = [2.0, 2.0, 2.0]", "k_kvs = \"fast\""),
+            "k_kvs",
+        ),
+        (
+            "unknown",
+            |t| t.replace("[runtime]", "[runtime]\nstale_ms = 3.0"),
+            "stale_ms",
+        ),
+        (
+            "robot",
+            |t| {
+                let s = t.find("robot_dir").unwrap();
+                let e = s + t[s..].find('\n').unwrap();
+                format!("{}robot_dir = \"/nonexistent\"{}", &t[..s], &t[e..])
+            },
+            "runtime.robot_dir",
+        ),
+    ];
+    for (tag, edit, field) in cases {
+        let sub = dir.path().join(tag);
+        std::fs::create_dir(&sub).unwrap();
+        let cfg = config_from(&sub, "m16ib_jacobian.toml", edit);
+        let out = Command::new(env!("CARGO_BIN_EXE_controller"))
+            .arg(&cfg)
+            .args([
+                "--lcm-url",
+                "memq://",
+                "--mode",
+                "lockstep",
+                "--duration-s",
+                "0",
+            ])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{tag}: {err}");
+        assert!(err.contains(field), "{tag}: `{field}` not in: {err}");
+        assert!(
+            err.contains("m16ib_jacobian.toml"),
+            "{tag}: file not named: {err}"
+        );
+    }
+}
+
+#[test]
+fn shipped_configs_load() {
+    for name in [
+        "m16ib_jacobian",
+        "m16ib_saturating",
+        "m16ib_constrained",
+        "m16ib_approach_equal",
+        "m16ib_approach_x",
+    ] {
+        let p = root()
+            .join("controller/configs")
+            .join(format!("{name}.toml"));
+        let out = Command::new(env!("CARGO_BIN_EXE_controller"))
+            .arg(&p)
+            .args([
+                "--lcm-url",
+                "memq://",
+                "--mode",
+                "realtime",
+                "--duration-s",
+                "0.01",
+            ])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{name}: {err}");
+        // Nobody publishes a status: every cycle is zero torque, none running.
+        assert!(err.contains("running: 0"), "{name}: {err}");
+    }
+}
+
+/// The paper harness's plant: off the J5 = 0 singularity, sensor 0.4 m behind `camera`.
+fn swinging_scenario() -> Scenario {
+    let p = root().join("sim-plant/scenarios/m16ib_swinging.toml");
+    let mut s = Scenario::load(&p).expect("scenario");
+    s.initial.q = vec![0.0, -0.2, -0.1, 0.0, -0.6, 0.0];
+    s.camera.mount_xyz = [0.0, 0.0, -0.4];
+    s
+}
+
+#[test]
+fn lockstep_against_sim_plant_converges_within_torque_limits() {
+    const T: &str = "lockstep_against_sim_plant_converges_within_torque_limits";
+    if !in_netns(T) {
+        return run_in_netns(T);
+    }
+    const SECONDS: f64 = 3.0;
+    let steps = (SECONDS * 1e3) as u64;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_from(dir.path(), "m16ib_jacobian.toml", |t| {
+        t.replace(
+            "sensor_offset_m = [0.0, 0.0, 0.0]",
+            "sensor_offset_m = [0.0, 0.0, -0.4]",
+        )
+    });
+    let model = Model::from_robot_dir(root().join("robot-model/robots/m16ib20")).unwrap();
+    let limits: Vec<f64> = model.torque_limits().collect();
+    let arm = AnthropomorphicArm::new(&model, "tool0").unwrap();
+
+    let mut lcm = Lcm::open(URL).unwrap();
+    let mut sim = Simulation::from_scenario(&swinging_scenario()).unwrap();
+    sim.operator(Operator::Arm);
+    let mut node = PlantNode::new(&mut lcm, sim).unwrap();
+    // Commands as the plant saw them: (mode, max |tau| / limit, all finite).
+    let seen: Arc<Mutex<Vec<(i8, f64, bool)>>> = Arc::default();
+    let s2 = seen.clone();
+    let lim2 = limits.clone();
+    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
+        let ratio = m
+            .tau_motor
+            .iter()
+            .zip(&lim2)
+            .map(|(t, l)| t.abs() / l)
+            .fold(0.0, f64::max);
+        let finite = m.tau_motor.iter().all(|t| t.is_finite());
+        s2.lock().unwrap().push((m.mode, ratio, finite));
+    })
+    .unwrap();
+    let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
+    node.publish(&mut lcm).unwrap();
+    let mut dist = Vec::with_capacity(steps as usize);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    let mut k = 0;
+    while k < steps && Instant::now() < give_up {
+        if node.lockstep_poll(&mut lcm).unwrap() {
+            k += 1;
+            let truth = node.sim().truth().pose.translation.vector;
+            let w = arm
+                .wrist_point(node.sim().plant().link_q(), Coordinates::Link)
+                .unwrap();
+            dist.push((w - truth).norm());
+            continue;
+        }
+        if !lcm.handle_timeout(Duration::from_millis(100)).unwrap() {
+            node.publish_status(&mut lcm).unwrap();
+        }
+    }
+    let status = child.wait().unwrap();
+    let err = stderr_of(&mut child);
+    assert_eq!(k, steps, "plant stepped {k} of {steps}; controller: {err}");
+    assert!(status.success(), "controller: {err}");
+    let seen = seen.lock().unwrap();
+    let torque = seen.iter().filter(|c| c.0 == JointCommand::TORQUE).count();
+    let worst = seen.iter().map(|c| c.1).fold(0.0, f64::max);
+    let tail = &dist[dist.len() - 500..];
+    let tail_max = tail.iter().cloned().fold(0.0, f64::max);
+    let first_in = dist.iter().position(|d| *d < 0.05);
+    println!(
+        "lockstep: {} commands, {torque} torque; worst |tau|/limit {worst:.3}; start {:.3} m, \
+         first within 50 mm at {first_in:?} ms, max over the last 0.5 s {:.1} mm; controller: {err}",
+        seen.len(),
+        dist[0],
+        tail_max * 1e3
+    );
+    assert!(seen.iter().all(|c| c.2), "non-finite torque");
+    // The controller clamps at the motor limits, so the ratio can reach but not pass 1.
+    assert!(worst <= 1.0 + 1e-9, "torque over limit: {worst}");
+    assert!(
+        torque as f64 >= 0.95 * steps as f64,
+        "{torque} torque commands"
+    );
+    // W starts ~0.5 m short; within 3 s it must be and stay within 50 mm (the paper harness's
+    // convergence bound, a fifth of the swing amplitude).
+    assert!(dist[0] > 0.3, "start distance {}", dist[0]);
+    assert!(tail_max < 0.05, "last 0.5 s: max {tail_max} m");
+}
+
+fn status(seq: i64, session: i64) -> JointStatus {
+    // The paper harness's home pose, motor side is not needed: any finite state is valid.
+    let q = vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0];
+    JointStatus {
+        utime: seq * 1000,
+        seq,
+        command_seq: seq - 1,
+        session_id: session,
+        num_joints: 6,
+        q_motor: q,
+        qd_motor: vec![0.0; 6],
+        tau_measured: vec![0.0; 6],
+        tau_commanded: vec![0.0; 6],
+        drive_state: vec![JointStatus::ENABLED; 6],
+        fault_code: vec![0; 6],
+    }
+}
+
+#[test]
+fn stale_status_gives_zero_torque() {
+    const T: &str = "stale_status_gives_zero_torque";
+    if !in_netns(T) {
+        return run_in_netns(T);
+    }
+    let cfg = root().join("controller/configs/m16ib_jacobian.toml");
+    let mut lcm = Lcm::open(URL).unwrap();
+    let seen: Arc<Mutex<Vec<JointCommand>>> = Arc::default();
+    let s2 = seen.clone();
+    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
+        s2.lock().unwrap().push(m)
+    })
+    .unwrap();
+    let mut child = spawn_controller(&cfg, "realtime", 2.0);
+    // Feed statuses at ~1 kHz until the controller has commanded torque for 200 cycles (or 20 s
+    // pass: a bound for a stuck run, not a timing assertion), then go silent.
+    let give_up = Instant::now() + Duration::from_secs(20);
+    let mut seq = 1;
+    let torque_count = |s: &Arc<Mutex<Vec<JointCommand>>>| {
+        s.lock()
+            .unwrap()
+            .iter()
+            .filter(|c| c.mode == JointCommand::TORQUE)
+            .count()
+    };
+    while torque_count(&seen) < 200 && Instant::now() < give_up {
+        lcm.publish(channels::HIL_JOINT_STATUS, &status(seq, 7))
+            .unwrap();
+        seq += 1;
+        let until = Instant::now() + Duration::from_millis(1);
+        while Instant::now() < until {
+            lcm.handle_timeout(Duration::from_micros(200)).unwrap();
+        }
+    }
+    let silent_from = seen.lock().unwrap().len();
+    // Collect until the controller exits.
+    while child.try_wait().unwrap().is_none() {
+        lcm.handle_timeout(Duration::from_millis(10)).unwrap();
+    }
+    while lcm.handle_timeout(Duration::from_millis(50)).unwrap() {}
+    let err = stderr_of(&mut child);
+    let seen = seen.lock().unwrap();
+    assert!(torque_count_of(&seen) >= 200, "controller never ran: {err}");
+    let torque: Vec<_> = seen
+        .iter()
+        .filter(|c| c.mode == JointCommand::TORQUE)
+        .collect();
+    assert!(
+        torque.iter().all(|c| c.session_id == 7),
+        "session not echoed"
+    );
+    assert!(
+        torque.iter().any(|c| c.tau_motor.iter().any(|t| *t != 0.0)),
+        "torque mode but all zero"
+    );
+    // Seq rises with every command (the test's subscriber queue may drop some under load).
+    assert!(seen.windows(2).all(|w| w[1].seq > w[0].seq));
+    // After the statuses stop, at most a few cycles (5 ms bound) keep torque; then zero torque.
+    let after = &seen[silent_from..];
+    assert!(
+        after.len() > 100,
+        "only {} commands after silence",
+        after.len()
+    );
+    let tail = &after[after.len() - 100..];
+    assert!(
+        tail.iter()
+            .all(|c| c.mode == JointCommand::ZERO_TORQUE && c.tau_motor.iter().all(|t| *t == 0.0)),
+        "stale status still commanded torque"
+    );
+    assert!(err.contains("-> Stale"), "staleness not reported: {err}");
+    println!(
+        "stale: {} commands, {} after silence; {err}",
+        seen.len(),
+        after.len()
+    );
+}
+
+fn torque_count_of(s: &[JointCommand]) -> usize {
+    s.iter().filter(|c| c.mode == JointCommand::TORQUE).count()
+}
