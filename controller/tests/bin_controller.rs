@@ -366,3 +366,27 @@ fn stale_status_gives_zero_torque() {
 fn torque_count_of(s: &[JointCommand]) -> usize {
     s.iter().filter(|c| c.mode == JointCommand::TORQUE).count()
 }
+
+#[test]
+fn sigint_stops_cleanly_with_a_summary() {
+    let cfg = root().join("controller/configs/m16ib_constrained.toml");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_controller"))
+        .arg(&cfg)
+        .args(["--lcm-url", "memq://", "--rt-priority", "10"])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Let it get into its loop (the summary would report 0 cycles otherwise; either passes).
+    std::thread::sleep(Duration::from_millis(300));
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
+    let status = child.wait().unwrap();
+    let err = stderr_of(&mut child);
+    assert!(status.success(), "{status}: {err}");
+    assert!(err.contains("controller: done;"), "{err}");
+    // SCHED_FIFO / mlockall either worked or were reported as refused.
+    assert!(
+        err.contains("SCHED_FIFO") && (err.contains("memory locked") || err.contains("mlockall")),
+        "{err}"
+    );
+}

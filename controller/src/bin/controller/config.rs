@@ -111,3 +111,55 @@ pub fn load(path: &Path) -> anyhow::Result<BinConfig> {
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     parse(&text, path)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BASE: &str = r#"
+kvs_law = "jacobian"
+[rdc.law]
+kind = "robust"
+k_rdc = [2000.0, 2000.0, 2000.0, 2000.0, 2000.0, 2000.0]
+phi = [20.0, 20.0, 20.0, 20.0, 20.0, 20.0]
+lambda = [20.0, 20.0, 20.0, 20.0, 20.0, 20.0]
+[runtime]
+robot_dir = "robots/m16ib20"
+"#;
+
+    #[test]
+    fn defaults_and_relative_robot_dir() {
+        let c = parse(BASE, Path::new("/etc/cfg/a.toml")).unwrap();
+        assert_eq!(c.runtime.stale_status_ms, 5.0);
+        assert_eq!(c.runtime.status_cycles, 100);
+        assert_eq!(c.runtime.publish_decimation, 1);
+        assert_eq!(c.runtime.grasp_orientation, GraspOrientation::Identity);
+        assert_eq!(c.robot_dir, Path::new("/etc/cfg/robots/m16ib20"));
+    }
+
+    #[test]
+    fn errors_name_file_and_field() {
+        let cases = [
+            ("publish_decimation = 0", "runtime.publish_decimation"),
+            ("status_cycles = 0", "runtime.status_cycles"),
+            (
+                "sensor_offset_m = [0.0, nan, 0.0]",
+                "runtime.sensor_offset_m",
+            ),
+            ("grasp_orientation = \"sideways\"", "grasp_orientation"),
+        ];
+        for (line, field) in cases {
+            let text = format!("{BASE}{line}\n");
+            let e = format!("{:#}", parse(&text, Path::new("x/c.toml")).unwrap_err());
+            assert!(e.contains(field) && e.contains("x/c.toml"), "{line}: {e}");
+        }
+        let e = format!(
+            "{:#}",
+            parse("dt = 0.001\n", Path::new("c.toml")).unwrap_err()
+        );
+        assert!(e.contains("[runtime]"), "{e}");
+        let text = BASE.replace("kvs_law = \"jacobian\"", "dt = -1.0");
+        let e = format!("{:#}", parse(&text, Path::new("c.toml")).unwrap_err());
+        assert!(e.contains("`dt`"), "{e}");
+    }
+}

@@ -590,3 +590,22 @@ impl ControllerNode {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::Histogram;
+
+    #[test]
+    fn histogram_quantiles_are_bin_upper_edges() {
+        let mut h = Histogram::new();
+        for i in 0..100 {
+            h.add(i as f64 + 0.5);
+        }
+        h.add(9000.0);
+        assert_eq!(h.count(), 101);
+        assert_eq!(h.quantile(0.5), 51.0);
+        assert_eq!(h.quantile(0.99), 100.0);
+        assert_eq!(h.quantile(1.0), 5001.0);
+        assert_eq!(h.max_us(), 9000.0);
+    }
+}

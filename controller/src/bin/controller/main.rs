@@ -9,6 +9,7 @@ mod config;
 mod edge;
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use anyhow::Context;
@@ -68,6 +69,26 @@ fn make_realtime(priority: i32) {
     }
 }
 
+/// Set by SIGINT / SIGTERM: the loop ends at the next cycle and the summary is printed.
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::Relaxed);
+}
+
+fn install_signal_handlers() {
+    let h = on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, h);
+        libc::signal(libc::SIGTERM, h);
+    }
+}
+
+fn stopping() -> bool {
+    STOP.load(Ordering::Relaxed)
+}
+
 fn monotonic_ns() -> i64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
@@ -104,6 +125,7 @@ fn main() {
 
 fn run() -> anyhow::Result<()> {
     let args = Args::parse();
+    install_signal_handlers();
     let cfg = config::load(&args.config)?;
     let mut lcm = lcm::Lcm::open(&args.lcm_url)
         .map_err(|e| anyhow::anyhow!("opening {}: {e}", args.lcm_url))?;
@@ -145,23 +167,38 @@ fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
     const PERIOD_NS: i64 = 1_000_000;
     let mut deadline = monotonic_ns();
     for _ in 0..cycles {
+        if stopping() {
+            break;
+        }
         deadline += PERIOD_NS;
         sleep_until_ns(deadline);
-        node.realtime_cycle(lcm, monotonic_ns() / 1000)?;
+        match node.realtime_cycle(lcm, monotonic_ns() / 1000) {
+            // A signal may interrupt liblcm's wait: that is the stop request, not an error.
+            Err(_) if stopping() => break,
+            r => r?,
+        }
     }
     Ok(())
 }
 
 fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyhow::Result<()> {
     let mut k = 0;
-    while k < cycles {
-        if node.lockstep_poll(lcm, monotonic_ns() / 1000)? {
+    while k < cycles && !stopping() {
+        let polled = match node.lockstep_poll(lcm, monotonic_ns() / 1000) {
+            Err(_) if stopping() => break,
+            r => r?,
+        };
+        if polled {
             k += 1;
             continue;
         }
         // Nothing new for 100 ms: our last command may have been lost; say it again.
-        if !lcm.handle_timeout(Duration::from_millis(100))? {
-            node.resend(lcm)?;
+        match lcm.handle_timeout(Duration::from_millis(100)) {
+            Err(_) if stopping() => break,
+            Ok(false) => node.resend(lcm)?,
+            r => {
+                r?;
+            }
         }
     }
     Ok(())
