@@ -287,6 +287,11 @@ impl ControllerNode {
         c
     }
 
+    /// QP counters of the optimal law in the current session.
+    pub fn qp_counters(&self) -> Option<OptimalKvsCounters> {
+        self.ctl.as_ref().and_then(|c| c.optimal_counters())
+    }
+
     /// Dispatches what liblcm has queued without waiting.
     pub fn pump(lcm: &mut Lcm) -> lcm::Result<()> {
         while lcm.handle_timeout(std::time::Duration::ZERO)? {}

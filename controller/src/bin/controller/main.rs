@@ -160,6 +160,9 @@ fn run() -> anyhow::Result<()> {
         h.max_us(),
         node.counters()
     );
+    if let Some(q) = node.qp_counters() {
+        eprintln!("controller: QP (last session) {q:?}");
+    }
     Ok(())
 }
 
@@ -202,4 +205,138 @@ fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
         }
     }
     Ok(())
+}
+
+/// Counts heap allocations made by the thread that switched counting on (other test threads
+/// allocate freely). Rust allocations only: liblcm's own C buffers are outside it.
+#[cfg(test)]
+mod counting {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        static ON: Cell<bool> = const { Cell::new(false) };
+        static COUNT: Cell<u64> = const { Cell::new(0) };
+    }
+
+    pub struct Counting;
+
+    // SAFETY: forwards to System; only bumps a thread-local counter on the side.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+            if ON.with(|o| o.get()) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: same layout contract as the caller's.
+            unsafe { System.alloc(l) }
+        }
+        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+            // SAFETY: p came from System.alloc with l.
+            unsafe { System.dealloc(p, l) }
+        }
+        unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+            if ON.with(|o| o.get()) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: p came from System with l.
+            unsafe { System.realloc(p, l, n) }
+        }
+    }
+
+    #[global_allocator]
+    static A: Counting = Counting;
+
+    /// Allocations made by `f` on this thread.
+    pub fn count(f: impl FnOnce()) -> u64 {
+        COUNT.with(|c| c.set(0));
+        ON.with(|o| o.set(true));
+        f();
+        ON.with(|o| o.set(false));
+        COUNT.with(|c| c.get())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use lcmtypes::channels;
+    use lcmtypes::hil::{CameraMeasurement, JointStatus};
+
+    use super::*;
+
+    /// The whole cycle (LCM dispatch, decode_into, controller step, four publishes) allocates
+    /// nothing once the session's controller is built.
+    #[test]
+    fn realtime_cycle_does_not_allocate_jacobian() {
+        cycles_do_not_allocate("configs/m16ib_jacobian.toml");
+    }
+
+    /// The optimal law with the QP on the library's worker thread: that thread allocates, the
+    /// loop thread does not.
+    #[test]
+    fn realtime_cycle_does_not_allocate_optimal_threaded() {
+        cycles_do_not_allocate("configs/m16ib_constrained.toml");
+        let cfg = config::load(
+            &PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_constrained.toml"),
+        )
+        .unwrap();
+        assert!(cfg.controller.threaded_qp);
+    }
+
+    #[test]
+    fn the_counter_counts() {
+        assert_eq!(
+            counting::count(|| drop(std::hint::black_box(vec![1u8; 10]))),
+            1
+        );
+    }
+
+    fn cycles_do_not_allocate(rel: &str) {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
+        let cfg = config::load(&path).unwrap();
+        let optimal = cfg.controller.kvs_law == controller::core::KvsLaw::Optimal;
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let mut node = ControllerNode::new(&mut lcm, cfg).unwrap();
+        let mut st = JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        let mut cam = CameraMeasurement {
+            valid: true,
+            position: [0.05, 0.0, 0.6],
+            orientation: [1.0, 0.0, 0.0, 0.0],
+            position_sigma: 0.001,
+            ..Default::default()
+        };
+        let mut run = |lcm: &mut lcm::Lcm, node: &mut ControllerNode, from: i64, to: i64| {
+            for k in from..to {
+                st.seq = k;
+                st.utime = k * 1000;
+                lcm.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
+                if k % 33 == 0 {
+                    cam.capture_utime = (k - 33).max(0) * 1000;
+                    cam.publish_utime = k * 1000;
+                    cam.seq = k / 33;
+                    lcm.publish(channels::HIL_CAMERA, &cam).unwrap();
+                }
+                node.realtime_cycle(lcm, k * 1000).unwrap();
+            }
+        };
+        run(&mut lcm, &mut node, 0, 500);
+        let n = counting::count(|| run(&mut lcm, &mut node, 500, 5500));
+        let c = node.counters();
+        assert_eq!(c.running, 5500, "{c:?}");
+        assert!(c.camera_used > 100, "{c:?}");
+        assert_eq!(n, 0, "{n} allocations in 5000 cycles");
+        assert_eq!(node.qp_counters().is_some(), optimal);
+        if let Some(q) = node.qp_counters() {
+            assert!(q.requests > 100, "{q:?}");
+        }
+    }
 }
