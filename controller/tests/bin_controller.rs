@@ -185,14 +185,34 @@ fn lockstep_against_sim_plant_converges_within_torque_limits() {
     if !in_netns(T) {
         return run_in_netns(T);
     }
+    lockstep_converges("m16ib_jacobian.toml", false);
+}
+
+/// Fig 12's optimal law through the binary; the QP inline (`threaded_qp = false`) so the
+/// debug-build solve time cannot make plans late.
+#[test]
+fn lockstep_constrained_optimal_converges() {
+    const T: &str = "lockstep_constrained_optimal_converges";
+    if !in_netns(T) {
+        return run_in_netns(T);
+    }
+    lockstep_converges("m16ib_constrained.toml", true);
+}
+
+fn lockstep_converges(name: &str, inline_qp: bool) {
     const SECONDS: f64 = 3.0;
     let steps = (SECONDS * 1e3) as u64;
     let dir = tempfile::tempdir().unwrap();
-    let cfg = config_from(dir.path(), "m16ib_jacobian.toml", |t| {
-        t.replace(
+    let cfg = config_from(dir.path(), name, |t| {
+        let t = t.replace(
             "sensor_offset_m = [0.0, 0.0, 0.0]",
             "sensor_offset_m = [0.0, 0.0, -0.4]",
-        )
+        );
+        if inline_qp {
+            t.replace("threaded_qp = true", "threaded_qp = false")
+        } else {
+            t
+        }
     });
     let model = Model::from_robot_dir(root().join("robot-model/robots/m16ib20")).unwrap();
     let limits: Vec<f64> = model.torque_limits().collect();
@@ -247,7 +267,7 @@ fn lockstep_against_sim_plant_converges_within_torque_limits() {
     let tail_max = tail.iter().cloned().fold(0.0, f64::max);
     let first_in = dist.iter().position(|d| *d < 0.05);
     println!(
-        "lockstep: {} commands, {torque} torque; worst |tau|/limit {worst:.3}; start {:.3} m, \
+        "lockstep {name}: {} commands, {torque} torque; worst |tau|/limit {worst:.3}; start {:.3} m, \
          first within 50 mm at {first_in:?} ms, max over the last 0.5 s {:.1} mm; controller: {err}",
         seen.len(),
         dist[0],
@@ -264,6 +284,17 @@ fn lockstep_against_sim_plant_converges_within_torque_limits() {
     // convergence bound, a fifth of the swing amplitude).
     assert!(dist[0] > 0.3, "start distance {}", dist[0]);
     assert!(tail_max < 0.05, "last 0.5 s: max {tail_max} m");
+    if inline_qp {
+        // One plan per 30 Hz frame (89 in 3 s measured), none failed.
+        let applied: u64 = err
+            .split("plans_applied: ")
+            .nth(1)
+            .and_then(|r| r.split(',').next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("no QP counters in: {err}"));
+        assert!(applied >= 80, "plans applied {applied}");
+        assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
+    }
 }
 
 fn status(seq: i64, session: i64) -> JointStatus {
