@@ -4,6 +4,16 @@
 //! decimated) and HIL_CONTROLLER_STATUS at ~10 Hz. Real-time mode runs 1 kHz on absolute
 //! CLOCK_MONOTONIC deadlines; lockstep mode answers each joint status with one command, for a
 //! plant in lockstep. The LCM handle stays on this thread; the QP worker is the library's.
+//!
+//! Known limits: controller_status has no percentile fields, so it carries mean/min/max per
+//! window and the exit summary prints compute-time p50/p99/max. In lockstep a camera frame the
+//! plant publishes right after a status may reach the next cycle instead (it carries its capture
+//! time, so VSDC places it correctly, but runs over udpm are not bit-for-bit repeatable).
+//! The Controller is rebuilt (allocating) once per arming session, never inside a session.
+//! `sim-plant/scenarios/m16ib_swinging.toml` as shipped starts at J5 = 0 with the sensor ahead
+//! of W, and the arm falls under gravity until the bench arms it (~0.3 s), by which time the
+//! target has left the field of view: see `[runtime]` in configs/ for the camera re-expression
+//! that works once the plant file starts off the singularity with the sensor set back.
 
 mod config;
 mod edge;
