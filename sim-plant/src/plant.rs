@@ -399,6 +399,31 @@ impl Plant {
         Ok(())
     }
 
+    /// Advances `dt` with the holding brakes engaged, as an industrial arm's are while its drives
+    /// are not enabled: every joint (motor and link) stands still where it is, the drives apply
+    /// and measure no torque, and the encoders keep reading the held angle.
+    pub fn hold(&mut self, dt: f64) -> Result<(), ConfigError> {
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(ConfigError::new("dt", "must be finite and > 0"));
+        }
+        let n = self.n;
+        self.x[n..2 * n].iter_mut().for_each(|v| *v = 0.0);
+        if self.flexible {
+            self.x[3 * n..4 * n].iter_mut().for_each(|v| *v = 0.0);
+        }
+        self.acc_prev.iter_mut().for_each(|a| *a = 0.0);
+        for i in 0..n {
+            self.tau_m[i] = 0.0;
+            self.out.tau_commanded[i] = 0.0;
+            self.out.tau_measured[i] = 0.0;
+            self.out.saturated[i] = false;
+        }
+        self.time += dt;
+        self.refresh_link_q();
+        self.sense(dt);
+        Ok(())
+    }
+
     /// Evaluates and holds M^-1 and C qd + G at the mid-step state, predicted with the last
     /// step's mean acceleration (so the held terms are second-order accurate over the step).
     fn freeze(&mut self, dt: f64) {

@@ -310,8 +310,15 @@ impl Simulation {
         let code = if self.stale { COMMAND_TIMEOUT_CODE } else { 0 };
         self.fault_code.iter_mut().for_each(|c| *c = code);
         self.counters.timeouts = self.gate.timeouts();
-        // Length fixed at construction and dt constant: step cannot fail.
-        let _ = self.plant.step(&self.tau_apply, STEP_US as f64 * 1e-6);
+        // Length fixed at construction and dt constant: neither call can fail. Before arming and
+        // after disarming the holding brakes keep the arm where it is (it would otherwise fall
+        // under gravity in the moments before the operator's ARM).
+        let dt = STEP_US as f64 * 1e-6;
+        let _ = if matches!(self.state, DriveState::Disabled | DriveState::Ready) {
+            self.plant.hold(dt)
+        } else {
+            self.plant.step(&self.tau_apply, dt)
+        };
         self.now_us += STEP_US;
         self.status_seq += 1;
         if let TargetSim::Swinging(t) = &mut self.target {

@@ -141,3 +141,44 @@ fn m16ib_holds_pose_under_motor_side_pd() {
         assert!(!out.saturated[i]);
     }
 }
+
+/// Holding brakes: before arming the arm stays where it starts (it would sag under gravity with
+/// the drives off); once armed with zero torque (QUICK_STOP after ARM keeps the drives powered
+/// at zero torque) gravity moves it.
+#[test]
+fn m16ib_brakes_hold_the_arm_until_armed() {
+    use sim_plant::sim::Operator;
+    let mut sim = shipped("m16ib_swinging.toml");
+    let q0 = sim.plant().outputs().q_motor.clone();
+    for _ in 0..300 {
+        sim.step();
+    }
+    let held = &sim.plant().outputs().q_motor;
+    let moved = q0
+        .iter()
+        .zip(held)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(moved < 1e-9, "moved {moved} motor rad while braked");
+    assert!(
+        sim.plant()
+            .outputs()
+            .qd_motor
+            .iter()
+            .all(|v| v.abs() < 1e-9)
+    );
+    sim.operator(Operator::Arm);
+    sim.operator(Operator::QuickStop);
+    for _ in 0..300 {
+        sim.step();
+    }
+    let fell = q0
+        .iter()
+        .zip(&sim.plant().outputs().q_motor)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        fell > 0.1,
+        "unbraked arm with zero torque moved only {fell} motor rad"
+    );
+}
