@@ -458,12 +458,19 @@ fn candump_of_a_run_decodes_with_the_dbc() {
         .stdout(std::process::Stdio::piped())
         .spawn()
         .expect("python3 -m cantools");
-    {
+    // Feed stdin from another thread: cantools writes as it reads, and a log larger than the
+    // pipe buffers would deadlock a writer that only reads the output afterwards.
+    let mut stdin = child.stdin.take().expect("stdin");
+    let input = log.to_owned();
+    let feeder = std::thread::spawn(move || {
         use std::io::Write;
-        let mut stdin = child.stdin.take().expect("stdin");
-        stdin.write_all(log.as_bytes()).expect("feeding cantools");
-    }
+        stdin.write_all(input.as_bytes())
+    });
     let out = child.wait_with_output().expect("cantools output");
+    feeder
+        .join()
+        .expect("feeder thread")
+        .expect("feeding cantools");
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "cantools failed");
     assert!(
