@@ -14,6 +14,9 @@ trap 'rm -f "$log"' EXIT
 set +e
 cargo test --workspace --all-targets --locked --release --no-fail-fast 2>&1 | tee "$log"
 status=${PIPESTATUS[0]}
+# Doc tests (usage examples, and compile_fail proofs such as "lcm::Lcm is not Sync").
+cargo test --workspace --doc --locked --release --no-fail-fast 2>&1 | tee -a "$log"
+[ "${PIPESTATUS[0]}" -eq 0 ] || status=1
 set -e
 # One closing line for the whole run: the sum over every test binary.
 awk '/^test result:/ { for (i = 1; i <= NF; i++) { if ($(i+1) ~ /^passed/) p += $i; if ($(i+1) ~ /^failed/) f += $i; if ($(i+1) ~ /^ignored/) s += $i } }
