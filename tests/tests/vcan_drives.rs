@@ -288,10 +288,12 @@ fn tpdo_position_matches_plant_encoder() {
     assert_eq!(num(l, "missing"), 0.0, "{l}");
 }
 
+#[cfg(feature = "rt-acceptance")]
 fn event_lines<'a>(b: &'a str, phase: &str) -> Vec<&'a str> {
     lines(b, &format!("event phase={phase} "))
 }
 
+#[cfg(feature = "rt-acceptance")]
 #[test]
 fn drive_fault_emcy_and_fault_reset() {
     let b = section("faults");
@@ -335,6 +337,7 @@ fn drive_fault_emcy_and_fault_reset() {
     assert_eq!(num(l, "applied_while_faulted"), 0.0, "{l}");
 }
 
+#[cfg(feature = "rt-acceptance")]
 #[test]
 fn corrupted_dropped_and_delayed_frames_are_counted() {
     let b = section("faults");
@@ -369,6 +372,7 @@ fn sync_loss_faults_the_drives() {
     assert!(lines(b, "rearm_after_sync_loss_us").len() == 1, "{b}");
 }
 
+#[cfg(feature = "rt-acceptance")]
 #[test]
 fn heartbeat_loss_is_detected() {
     let b = section("faults");

@@ -743,8 +743,16 @@ fn faults(args: &Args) -> Res<()> {
     rig.start_cycling();
     rig.run_ms(30)?;
     print_events(&rig, e2, "sync_loss");
-    rig.buses[0].master.fault_reset();
-    rig.run_ms(20)?;
+    // Fault reset is a rising edge of controlword bit 7: under a stalled guest the RPDO that
+    // carries it can be overtaken by the next one, so it is repeated until no drive is in Fault.
+    for _ in 0..10 {
+        rig.buses[0].master.fault_reset();
+        rig.run_ms(20)?;
+        let m = &rig.buses[0].master;
+        if (0..2).all(|i| m.drive_state(i) != Some(State::Fault)) {
+            break;
+        }
+    }
     rig.buses[0]
         .master
         .arm()
