@@ -63,6 +63,49 @@ pub(crate) fn set_fifo(cmd: &mut Command, priority: u8) {
     }
 }
 
+/// Pins `cmd` (and everything it forks) to one host CPU.
+///
+/// For UML: each guest syscall is a ptrace stop of the guest process and a wake-up of the UML
+/// kernel process. When the two sit on different vCPUs of this VM, every wake-up is a
+/// cross-CPU IPI, a hypervisor exit; on one CPU a guest syscall costs ~8 us instead of ~22 us
+/// (measured with a getppid loop in the guest). Concurrent guests take CPUs from the last
+/// allowed one downwards, so two guests do not share one CPU when the host has two.
+pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
+    static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity only writes into it.
+    let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: the pointer and size describe `allowed`.
+    let ok =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) }
+            == 0;
+    if !ok {
+        return;
+    }
+    let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
+        // SAFETY: `c` is below CPU_SETSIZE.
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) })
+        .collect();
+    let Some(n) = std::num::NonZeroUsize::new(cpus.len()) else {
+        return;
+    };
+    let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % n.get();
+    let cpu = cpus[cpus.len() - 1 - k];
+    // SAFETY: as above.
+    let mut one: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: `cpu` is below CPU_SETSIZE.
+    unsafe { libc::CPU_SET(cpu, &mut one) };
+    // SAFETY: the closure only makes one async-signal-safe syscall between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &one) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+}
+
 /// Spawns `cmd` in a new process group and waits at most `timeout` for it.
 pub(crate) fn run_with_timeout(mut cmd: Command, what: &str, timeout: Duration) -> Result<Ended> {
     cmd.process_group(0);

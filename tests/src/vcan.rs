@@ -65,7 +65,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::netns::LO_MULTICAST_SETUP;
-use crate::proc::{Ended, run_with_timeout, set_fifo};
+use crate::proc::{Ended, pin_to_one_cpu, run_with_timeout, set_fifo};
 use crate::rundir::RunDir;
 use crate::shell::{quote, run_lines};
 use crate::{Cmd, Error, Output, Result};
@@ -484,6 +484,7 @@ impl VcanEnv {
                 if let Some((_, so)) = shim {
                     c.env("LD_PRELOAD", so);
                 }
+                pin_to_one_cpu(&mut c);
                 if let Some(p) = self.opts.rt_priority {
                     set_fifo(&mut c, p);
                 }
@@ -555,7 +556,8 @@ impl VcanEnv {
                   mountpoint -q /dev || mount -t devtmpfs devtmpfs /dev || fail mount /dev\n\
                   mkdir -p /dev/pts /dev/shm\n\
                   mount -t devpts devpts /dev/pts || fail mount /dev/pts\n\
-                  mount -t tmpfs tmpfs /dev/shm || fail mount /dev/shm\n",
+                  mount -t tmpfs tmpfs /dev/shm || fail mount /dev/shm\n\
+                  echo -1 > /proc/sys/kernel/sched_rt_runtime_us || fail rt throttling\n",
             );
             for module in MODULES {
                 let p = quote(m.join(module));
