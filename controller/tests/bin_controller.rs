@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use lcm::Lcm;
 use lcmtypes::channels;
-use lcmtypes::hil::{JointCommand, JointStatus};
+use lcmtypes::hil::{JointCommand, JointStatus, KvsReference};
 use robot_model::{AnthropomorphicArm, Coordinates, Model};
 use sim_plant::edge::PlantNode;
 use sim_plant::scenario::Scenario;
@@ -199,6 +199,9 @@ fn lockstep_constrained_optimal_converges() {
     lockstep_converges("m16ib_constrained.toml", true);
 }
 
+/// Messages collected by an LCM handler.
+type Shared<T> = Arc<Mutex<Vec<T>>>;
+
 fn lockstep_converges(name: &str, inline_qp: bool) {
     const SECONDS: f64 = 3.0;
     let steps = (SECONDS * 1e3) as u64;
@@ -235,6 +238,20 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
             .fold(0.0, f64::max);
         let finite = m.tau_motor.iter().all(|t| t.is_finite());
         s2.lock().unwrap().push((m.mode, ratio, finite));
+    })
+    .unwrap();
+    // Clamped commands and unclamped demands by controller seq, to check one against the other.
+    let cmds: Shared<(i64, Vec<f64>)> = Arc::default();
+    let demands: Shared<(i64, Vec<f64>)> = Arc::default();
+    let (c2, d2) = (cmds.clone(), demands.clone());
+    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
+        if m.mode == JointCommand::TORQUE {
+            c2.lock().unwrap().push((m.seq, m.tau_motor));
+        }
+    })
+    .unwrap();
+    lcm.subscribe(channels::HIL_KVS_REFERENCE, move |_, m: KvsReference| {
+        d2.lock().unwrap().push((m.seq, m.tau_demand));
     })
     .unwrap();
     let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
@@ -274,6 +291,29 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
         tail_max * 1e3
     );
     assert!(seen.iter().all(|c| c.2), "non-finite torque");
+    // kvs_reference.tau_demand is the RDC torque before the clamp: the command is its clamp.
+    let (cmds, demands) = (cmds.lock().unwrap(), demands.lock().unwrap());
+    let by_seq: std::collections::HashMap<i64, &Vec<f64>> =
+        cmds.iter().map(|(s, t)| (*s, t)).collect();
+    let mut matched = 0;
+    let mut demand_worst = 0.0f64;
+    for (seq, d) in demands.iter() {
+        assert_eq!(d.len(), limits.len(), "tau_demand length");
+        let Some(c) = by_seq.get(seq) else { continue };
+        matched += 1;
+        for ((d, c), l) in d.iter().zip(c.iter()).zip(&limits) {
+            assert!(
+                (d.clamp(-l, *l) - c).abs() < 1e-9,
+                "seq {seq}: demand {d}, command {c}"
+            );
+            demand_worst = demand_worst.max(d.abs() / l);
+        }
+    }
+    assert!(
+        matched as f64 >= 0.9 * steps as f64,
+        "{matched} demands matched a command"
+    );
+    println!("lockstep {name}: worst |tau_demand|/limit {demand_worst:.3} over {matched} cycles");
     // The controller clamps at the motor limits, so the ratio can reach but not pass 1.
     assert!(worst <= 1.0 + 1e-9, "torque over limit: {worst}");
     assert!(

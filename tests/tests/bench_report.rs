@@ -72,6 +72,7 @@ fn write_synthetic(path: &Path) {
             q_d: vec![0.0; 2],
             qd_d: vec![0.0; 2],
             qdd_d: vec![0.0; 2],
+            tau_demand: vec![0.0; 2],
             pose_error: pose_error(t, k),
         };
         w.write_message(T0 + t, ch::HIL_KVS_REFERENCE, &r).unwrap();

@@ -260,6 +260,7 @@ impl ControllerNode {
                 q_d: v(),
                 qd_d: v(),
                 qdd_d: v(),
+                tau_demand: v(),
                 ..Default::default()
             },
             estimate: EstimateMsg::default(),
@@ -521,6 +522,8 @@ impl ControllerNode {
         k.q_d.copy_from_slice(&r.q_d);
         k.qd_d.copy_from_slice(&r.qd_d);
         k.qdd_d.copy_from_slice(&r.qdd_d);
+        k.tau_demand
+            .copy_from_slice(&self.out.rdc.tau_unclamped[..N]);
         // Target minus wrist point, then the rotation from the tool to the target estimate.
         let dp = -r.wrist_error;
         let rv = tool.map_or(Vector3::zeros(), |t| {
