@@ -115,6 +115,12 @@ impl Histogram {
     pub fn max_us(&self) -> f64 {
         self.max_us
     }
+    /// Empties it in place (5001 stores, once per status window; no allocation).
+    fn clear(&mut self) {
+        self.bins.fill(0);
+        self.count = 0;
+        self.max_us = 0.0;
+    }
 }
 
 #[derive(Default)]
@@ -160,6 +166,8 @@ pub struct ControllerNode {
     last_cycle_start: Option<i64>,
     last_qp: OptimalKvsCounters,
     pub compute: Histogram,
+    /// Compute times of the current status window, for its p50/p99.
+    window_compute: Histogram,
     gate: Gate,
 }
 
@@ -277,6 +285,7 @@ impl ControllerNode {
             last_cycle_start: None,
             last_qp: OptimalKvsCounters::default(),
             compute: Histogram::new(),
+            window_compute: Histogram::new(),
             gate: Gate::NoStatus,
             cfg,
         })
@@ -484,6 +493,7 @@ impl ControllerNode {
         }
         let us = t0.elapsed().as_secs_f64() * 1e6;
         self.compute.add(us);
+        self.window_compute.add(us);
         let w = &mut self.window;
         w.cycles += 1;
         w.compute_sum += us;
@@ -574,6 +584,9 @@ impl ControllerNode {
         st.cycle_period_max_us = w.period_max;
         st.compute_time_mean_us = w.compute_sum / n;
         st.compute_time_max_us = w.compute_max;
+        st.compute_time_p50_us = self.window_compute.quantile(0.5);
+        st.compute_time_p99_us = self.window_compute.quantile(0.99);
+        self.window_compute.clear();
         st.saturation.copy_from_slice(&w.saturation);
         if let Some(ctl) = &self.ctl
             && let Some(c) = ctl.optimal_counters()
@@ -615,5 +628,9 @@ mod tests {
         assert_eq!(h.quantile(0.99), 100.0);
         assert_eq!(h.quantile(1.0), 5001.0);
         assert_eq!(h.max_us(), 9000.0);
+        h.clear();
+        assert_eq!((h.count(), h.max_us()), (0, 0.0));
+        h.add(3.2);
+        assert_eq!(h.quantile(0.99), 4.0);
     }
 }

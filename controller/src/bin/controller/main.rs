@@ -5,8 +5,8 @@
 //! CLOCK_MONOTONIC deadlines; lockstep mode answers each joint status with one command, for a
 //! plant in lockstep. The LCM handle stays on this thread; the QP worker is the library's.
 //!
-//! Known limits: controller_status has no percentile fields, so it carries mean/min/max per
-//! window and the exit summary prints compute-time p50/p99/max. In lockstep a camera frame the
+//! controller_status carries the compute time's mean, max, p50 and p99 per window (1 us bins);
+//! the exit summary prints p50/p99/max over the whole run. Known limits: in lockstep a camera frame the
 //! plant publishes right after a status may reach the next cycle instead (it carries its capture
 //! time, so VSDC places it correctly, but runs over udpm are not bit-for-bit repeatable).
 //! The Controller is rebuilt (allocating) once per arming session, never inside a session.
@@ -290,6 +290,60 @@ mod tests {
         )
         .unwrap();
         assert!(cfg.controller.threaded_qp);
+    }
+
+    /// Each status window reports its own compute-time percentiles, consistent with its max.
+    #[test]
+    fn status_carries_window_compute_percentiles() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
+        let cfg = config::load(&path).unwrap();
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let s2 = seen.clone();
+        lcm.subscribe(
+            channels::HIL_CONTROLLER_STATUS,
+            move |_, m: lcmtypes::hil::ControllerStatus| s2.lock().unwrap().push(m),
+        )
+        .unwrap();
+        let mut node = ControllerNode::new(&mut lcm, cfg).unwrap();
+        let st = JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        for k in 0..300 {
+            let s = JointStatus {
+                seq: k,
+                utime: k * 1000,
+                ..st.clone()
+            };
+            lcm.publish(channels::HIL_JOINT_STATUS, &s).unwrap();
+            node.realtime_cycle(&mut lcm, k * 1000).unwrap();
+        }
+        ControllerNode::pump(&mut lcm).unwrap();
+        let seen = seen.lock().unwrap();
+        assert_eq!(seen.len(), 3, "one status per 100 cycles");
+        for m in seen.iter() {
+            assert_eq!(m.window_cycles, 100);
+            assert!(m.compute_time_p50_us >= 1.0, "{m:?}");
+            assert!(m.compute_time_p50_us <= m.compute_time_p99_us, "{m:?}");
+            // Upper bin edges: p99 is at most 1 us above the largest sample.
+            assert!(
+                m.compute_time_p99_us <= m.compute_time_max_us + 1.0,
+                "{m:?}"
+            );
+            // Markov: at most half the samples reach twice the mean, so p50 <= 2 mean (+1 bin).
+            assert!(
+                m.compute_time_p50_us <= 2.0 * m.compute_time_mean_us + 1.0,
+                "{m:?}"
+            );
+        }
     }
 
     #[test]
