@@ -1,44 +1,10 @@
 //! The 1 kHz path (master cycle, drives answering SYNC, feedback events) never allocates.
-//! Only allocations made on the measuring thread count (libtest's own threads allocate too).
+//! `alloc_counter` counts only this thread's allocations (libtest's own threads allocate too).
 
 mod common;
 
 use canopen::drive::PlantFeedback;
 use canopen::master::MasterEvent;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::hint::black_box;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    static MEASURING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn count() {
-    if MEASURING.try_with(|m| m.get()).unwrap_or(false) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn cycle_path_does_not_allocate() {
@@ -47,44 +13,40 @@ fn cycle_path_does_not_allocate() {
     let mut now = sim.now;
     let common::Sim { master, drives, .. } = &mut sim;
     let mut feedbacks = 0u32;
-    // Sanity: the counter sees an allocation on this thread.
-    MEASURING.with(|m| m.set(true));
-    drop(black_box(vec![1u8; 4]));
-    assert_eq!(ALLOCS.swap(0, Ordering::Relaxed), 1);
-    for k in 0..1000i32 {
-        now = now.add_micros(1000);
-        for (i, d) in drives.iter_mut().enumerate() {
-            d.handle_timeout(now);
-            d.set_feedback(PlantFeedback {
-                position_counts: k * (i as i32 + 1),
-                velocity_counts_per_s: 0,
-                torque_actual_permille: None,
-            });
-        }
-        master.handle_timeout(now);
-        for i in 0..3 {
-            master.set_torque(i, 0.1 * (k % 7) as f64).unwrap();
-        }
-        master.cycle(now);
-        while let Some(f) = master.poll_transmit() {
+    let allocs = alloc_counter::count(|| {
+        for k in 0..1000i32 {
+            now = now.add_micros(1000);
+            for (i, d) in drives.iter_mut().enumerate() {
+                d.handle_timeout(now);
+                d.set_feedback(PlantFeedback {
+                    position_counts: k * (i as i32 + 1),
+                    velocity_counts_per_s: 0,
+                    torque_actual_permille: None,
+                });
+            }
+            master.handle_timeout(now);
+            for i in 0..3 {
+                master.set_torque(i, 0.1 * (k % 7) as f64).unwrap();
+            }
+            master.cycle(now);
+            while let Some(f) = master.poll_transmit() {
+                for d in drives.iter_mut() {
+                    d.handle_frame(now, &f);
+                }
+            }
             for d in drives.iter_mut() {
-                d.handle_frame(now, &f);
+                while let Some(f) = d.poll_transmit() {
+                    master.handle_frame(now, &f);
+                }
+                while d.poll_event().is_some() {}
+            }
+            while let Some(e) = master.poll_event() {
+                if matches!(e, MasterEvent::Feedback(_)) {
+                    feedbacks += 1;
+                }
             }
         }
-        for d in drives.iter_mut() {
-            while let Some(f) = d.poll_transmit() {
-                master.handle_frame(now, &f);
-            }
-            while d.poll_event().is_some() {}
-        }
-        while let Some(e) = master.poll_event() {
-            if matches!(e, MasterEvent::Feedback(_)) {
-                feedbacks += 1;
-            }
-        }
-    }
-    MEASURING.with(|m| m.set(false));
-    let allocs = ALLOCS.load(Ordering::Relaxed);
+    });
     assert_eq!(feedbacks, 3000, "every SYNC answered by every drive");
     assert_eq!(allocs, 0, "allocations in 1000 cycles");
     // k = 999: 999 % 7 = 5, 0.5 Nm of 2 Nm rated.

@@ -6,39 +6,6 @@ mod common;
 use canopen::bus::CanBus;
 use canopen::drive::PlantFeedback;
 use hil_bridge::{Command, Mode};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    static MEASURING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn count() {
-    if MEASURING.try_with(|m| m.get()).unwrap_or(false) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn cycle_path_does_not_allocate() {
@@ -55,64 +22,62 @@ fn cycle_path_does_not_allocate() {
     let mut now = *now;
     let tau = [0.3, -0.2, 0.5, 10.0]; // the last one is clamped every cycle
     let (mut statuses, mut reports, mut frames) = (0u32, 0u32, 0u64);
-    MEASURING.with(|m| m.set(true));
-    drop(std::hint::black_box(vec![1u8]));
-    assert_eq!(ALLOCS.swap(0, Ordering::Relaxed), 1, "the counter works");
-    for k in 0..2000i64 {
-        now = now.add_micros(1000);
-        for (i, j) in joints.iter_mut().enumerate() {
-            j.drive.set_feedback(PlantFeedback {
-                position_counts: (k as i32) * (i as i32 + 1),
-                velocity_counts_per_s: 0,
-                torque_actual_permille: None,
-            });
-            j.drive.handle_timeout(now);
-        }
-        let c = Command {
-            seq: 1_000_000 + k,
-            session_id: session,
-            mode: Mode::Torque,
-            tau_motor: &tau,
-        };
-        let _ = bridge.handle_command(now, &c);
-        bridge.handle_timeout(now);
-        bridge.cycle(now);
-        loop {
-            let mut moved = false;
-            while let Some((b, f)) = bridge.poll_transmit() {
-                let _ = ports[b].send(&f);
-                frames += 1;
-                moved = true;
+    let allocs = alloc_counter::count(|| {
+        for k in 0..2000i64 {
+            now = now.add_micros(1000);
+            for (i, j) in joints.iter_mut().enumerate() {
+                j.drive.set_feedback(PlantFeedback {
+                    position_counts: (k as i32) * (i as i32 + 1),
+                    velocity_counts_per_s: 0,
+                    torque_actual_permille: None,
+                });
+                j.drive.handle_timeout(now);
             }
-            for j in joints.iter_mut() {
-                while let Ok(Some(f)) = j.port.try_recv() {
-                    j.drive.handle_frame(now, &f);
-                }
-                while let Some(f) = j.drive.poll_transmit() {
-                    let _ = j.port.send(&f);
+            let c = Command {
+                seq: 1_000_000 + k,
+                session_id: session,
+                mode: Mode::Torque,
+                tau_motor: &tau,
+            };
+            let _ = bridge.handle_command(now, &c);
+            bridge.handle_timeout(now);
+            bridge.cycle(now);
+            loop {
+                let mut moved = false;
+                while let Some((b, f)) = bridge.poll_transmit() {
+                    let _ = ports[b].send(&f);
+                    frames += 1;
                     moved = true;
                 }
-                while j.drive.poll_event().is_some() {}
-            }
-            for (b, port) in ports.iter_mut().enumerate() {
-                while let Ok(Some(f)) = port.try_recv() {
-                    bridge.handle_frame(now, b, &f);
+                for j in joints.iter_mut() {
+                    while let Ok(Some(f)) = j.port.try_recv() {
+                        j.drive.handle_frame(now, &f);
+                    }
+                    while let Some(f) = j.drive.poll_transmit() {
+                        let _ = j.port.send(&f);
+                        moved = true;
+                    }
+                    while j.drive.poll_event().is_some() {}
+                }
+                for (b, port) in ports.iter_mut().enumerate() {
+                    while let Ok(Some(f)) = port.try_recv() {
+                        bridge.handle_frame(now, b, &f);
+                    }
+                }
+                if !moved {
+                    break;
                 }
             }
-            if !moved {
-                break;
+            if bridge.poll_joint_status().is_some() {
+                statuses += 1;
             }
+            if bridge.poll_bridge_status(now).is_some() {
+                reports += 1;
+            }
+            while bridge.poll_event().is_some() {}
         }
-        if bridge.poll_joint_status().is_some() {
-            statuses += 1;
-        }
-        if bridge.poll_bridge_status(now).is_some() {
-            reports += 1;
-        }
-        while bridge.poll_event().is_some() {}
-    }
-    MEASURING.with(|m| m.set(false));
-    assert_eq!(ALLOCS.load(Ordering::Relaxed), 0);
+    });
+    assert_eq!(allocs, 0, "allocations in 2000 cycles");
     assert_eq!(statuses, 2000);
     assert!((19..=21).contains(&reports), "{reports}");
     assert!(frames >= 2000 * 6, "{frames}");

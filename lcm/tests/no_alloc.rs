@@ -7,49 +7,9 @@ mod common;
 use lcm::Lcm;
 use lcmtypes::channels::HIL_JOINT_STATUS;
 use lcmtypes::hil::JointStatus;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
-
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    /// Counting is per thread: libtest's own threads may allocate meanwhile.
-    static ENABLED: Cell<bool> = const { Cell::new(false) };
-}
-
-fn counting() -> bool {
-    ENABLED.try_with(Cell::get).unwrap_or(false)
-}
-
-// SAFETY: forwards to the system allocator and only counts.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as ours.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: same contract as ours.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn publish_and_subscribe_into_do_not_allocate_after_warm_up() {
@@ -74,15 +34,11 @@ fn publish_and_subscribe_into_do_not_allocate_after_warm_up() {
     for i in 0..10 {
         cycle(&mut lcm, i);
     }
-    ENABLED.set(true);
-    for i in 10..1010 {
-        cycle(&mut lcm, i);
-    }
-    ENABLED.set(false);
-    assert_eq!(
-        ALLOCS.load(Ordering::SeqCst),
-        0,
-        "Rust allocations in 1000 publish+handle cycles"
-    );
+    let allocs = alloc_counter::count(|| {
+        for i in 10..1010 {
+            cycle(&mut lcm, i);
+        }
+    });
+    assert_eq!(allocs, 0, "Rust allocations in 1000 publish+handle cycles");
     assert_eq!(sum_seq.load(Ordering::SeqCst), (0..1010).sum::<u64>());
 }

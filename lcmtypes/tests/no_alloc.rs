@@ -1,41 +1,8 @@
 //! The 1 kHz path does not allocate: encoding into a caller buffer and `decode_into` a
-//! message of the same shape make zero heap allocations (counted by a global allocator).
+//! message of the same shape make zero heap allocations (counted by `alloc_counter`).
 
 use lcmtypes::Message;
 use lcmtypes::hil::{JointCommand, JointStatus};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Only the test thread is counted; the harness allocates on its own threads.
-    static ON: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
-fn count() {
-    if ON.with(|on| on.get()) {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        count();
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        count();
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 #[test]
 fn steady_state_encode_and_decode_into_do_not_allocate() {
@@ -63,20 +30,18 @@ fn steady_state_encode_and_decode_into_do_not_allocate() {
     let n = cmd.encode(&mut buf).unwrap();
     rx_cmd.decode_into(&buf[..n]).unwrap();
 
-    ON.with(|on| on.set(true));
-    let before = ALLOCS.load(Ordering::Relaxed);
-    for k in 0..1000 {
-        status.seq = k;
-        status.q_motor[k as usize % 6] = k as f64 * 1e-3;
-        let n = status.encode(&mut buf).unwrap();
-        rx_status.decode_into(&buf[..n]).unwrap();
-        cmd.seq = k;
-        cmd.tau_motor[0] = -(k as f64);
-        let n = cmd.encode(&mut buf).unwrap();
-        rx_cmd.decode_into(&buf[..n]).unwrap();
-    }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
-    ON.with(|on| on.set(false));
+    let allocs = alloc_counter::count(|| {
+        for k in 0..1000 {
+            status.seq = k;
+            status.q_motor[k as usize % 6] = k as f64 * 1e-3;
+            let n = status.encode(&mut buf).unwrap();
+            rx_status.decode_into(&buf[..n]).unwrap();
+            cmd.seq = k;
+            cmd.tau_motor[0] = -(k as f64);
+            let n = cmd.encode(&mut buf).unwrap();
+            rx_cmd.decode_into(&buf[..n]).unwrap();
+        }
+    });
     assert_eq!(allocs, 0, "{allocs} allocations in 1000 cycles");
     assert_eq!(rx_status, status);
     assert_eq!(rx_cmd, cmd);
