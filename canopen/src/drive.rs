@@ -7,6 +7,10 @@
 //! zero unless Operation Enabled in mode 10, clamped by 0x6072). Fault injection hooks make it
 //! drop, delay or corrupt frames, fall silent like a bus-off node, or raise a fault.
 //!
+//! A SYNC with the CiA 301 counter byte puts the counter modulo 4 in the manufacturer-specific
+//! statusword bits 14-15 of the TPDO it triggers, so the master can tell which SYNC a TPDO
+//! answers (see `MasterConfig::sync_counter`); an empty SYNC leaves them 0.
+//!
 //! Stop ramps (quick stop, fault reaction) are emulated as zero torque until the plant reports
 //! standstill or `stop_timeout_us` passes; the plant model decides how the joint coasts.
 
@@ -197,6 +201,8 @@ pub struct VirtualDrive {
     rpdo_latch: Option<Frame>,
     tpdo_sync_count: u32,
     last_sync: Option<Instant>,
+    /// Counter of the last SYNC modulo 4, echoed in statusword bits 14-15.
+    sync_echo: u8,
     next_heartbeat: Option<Instant>,
     stop_since: Option<Instant>,
     feedback: PlantFeedback,
@@ -337,6 +343,7 @@ impl VirtualDrive {
             rpdo_latch: None,
             tpdo_sync_count: 0,
             last_sync: None,
+            sync_echo: 0,
             next_heartbeat: None,
             stop_since: None,
             feedback: PlantFeedback::default(),
@@ -479,8 +486,8 @@ impl VirtualDrive {
                 self.on_nmt(now, m.command);
             }
         } else if id == SYNC_ID {
-            if crate::cia301::Sync::decode(f).is_ok() {
-                self.on_sync(now);
+            if let Ok(sync) = crate::cia301::Sync::decode(f) {
+                self.on_sync(now, sync.counter);
             }
         } else if id == node.sdo_rx_id() {
             if self.nmt != Some(NmtState::Stopped)
@@ -710,11 +717,12 @@ impl VirtualDrive {
         }
     }
 
-    fn on_sync(&mut self, now: Instant) {
+    fn on_sync(&mut self, now: Instant, counter: Option<u8>) {
         if self.nmt != Some(NmtState::Operational) {
             return;
         }
         self.last_sync = Some(now);
+        self.sync_echo = counter.map_or(0, |c| c & 3);
         if let Some(f) = self.rpdo_latch.take() {
             self.apply_rpdo(now, &f);
         }
@@ -838,7 +846,10 @@ impl VirtualDrive {
     }
 
     fn update_statusword(&mut self) {
-        let sw = self.psm.state().statusword_bits() | sw::VOLTAGE_ENABLED | sw::REMOTE;
+        let sw = self.psm.state().statusword_bits()
+            | sw::VOLTAGE_ENABLED
+            | sw::REMOTE
+            | (self.sync_echo as u16) << crate::master::SYNC_ECHO_SHIFT;
         self.od.set(self.s.statusword, sw as i64);
     }
 

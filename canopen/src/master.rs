@@ -8,7 +8,8 @@
 //! Cycle ([`DriveMaster::cycle`]): one RPDO1 per drive (controlword + target torque in per
 //! mille of rated torque), then SYNC; the drives apply the RPDOs at that SYNC and answer with
 //! TPDO1, which becomes [`MasterEvent::Feedback`]. Torque is zero unless armed and the drive
-//! reports Operation Enabled.
+//! reports Operation Enabled. With [`MasterConfig::sync_counter`] the SYNC carries a counter
+//! that the drives echo in the statusword, so a late answer to an older SYNC is stale.
 //!
 //! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat or an unexpected NMT state
 //! (or an error frame) quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
@@ -55,6 +56,13 @@ pub struct MasterConfig {
     pub sdo_timeout_us: u64,
     /// `Some(brs)`: PDOs as CAN FD, and TPDO1 carries velocity actual too (12 bytes).
     pub fd: Option<bool>,
+    /// `Some(overflow)`: SYNC carries the CiA 301 counter, 1..=overflow (the producer's 0x1019;
+    /// a multiple of 4 in 4..=240), and a TPDO counts as feedback of the last SYNC only if its
+    /// statusword bits 14-15 (manufacturer specific) echo that counter modulo 4. This is how
+    /// a steady TPDO delay shows: the answer of an older SYNC is stale, not fresh. Needs drives
+    /// that echo the counter ([`crate::drive::VirtualDrive`] does); `None` (the default):
+    /// an empty SYNC, and any TPDO after a SYNC is its answer.
+    pub sync_counter: Option<u8>,
 }
 
 impl MasterConfig {
@@ -68,6 +76,7 @@ impl MasterConfig {
             boot_timeout_us: 1_000_000,
             sdo_timeout_us: 50_000,
             fd: None,
+            sync_counter: None,
         }
     }
 }
@@ -153,6 +162,11 @@ pub struct Feedback {
     pub position_rad: f64,
     /// Velocity actual in counts/s, CAN FD layout only.
     pub velocity_counts_per_s: Option<i32>,
+    /// With [`MasterConfig::sync_counter`]: the echoed counter modulo 4, and whether it names
+    /// an older SYNC than the last one sent (then `sync_at` is that older SYNC's time, or the
+    /// last one's if it is more than 3 SYNCs old).
+    pub sync_echo: Option<u8>,
+    pub stale: bool,
 }
 
 /// What the master reports.
@@ -195,8 +209,11 @@ pub enum MasterEvent {
 pub struct DriveErrors {
     pub emergencies: u32,
     pub heartbeat_losses: u32,
-    /// Cycles that ended without a TPDO from this drive.
+    /// Cycles that ended without a TPDO from this drive (answering that cycle's SYNC, when
+    /// [`MasterConfig::sync_counter`] is on).
     pub missed_feedback: u64,
+    /// TPDOs whose SYNC counter echo named an older SYNC (with [`MasterConfig::sync_counter`]).
+    pub stale_feedback: u64,
     /// Frames from this drive that did not decode.
     pub bad_frames: u64,
     pub sdo_aborts: u32,
@@ -258,6 +275,9 @@ struct DriveCtx {
 
 const EVENTS: usize = 256;
 
+/// Statusword bits 14-15 carry the SYNC counter echo (see [`MasterConfig::sync_counter`]).
+pub const SYNC_ECHO_SHIFT: u32 = 14;
+
 /// The host core for one bus of CiA 402 drives.
 pub struct DriveMaster {
     cfg: MasterConfig,
@@ -268,6 +288,10 @@ pub struct DriveMaster {
     quick_stop: bool,
     cycles: u64,
     last_cycle: Instant,
+    /// Counter of the last SYNC sent (0: none yet, or no counter).
+    sync_counter: u8,
+    /// `now` of the last four SYNCs, by counter modulo 4.
+    sync_times: [Instant; 4],
     tx: VecDeque<Frame>,
     tx_dropped: u64,
     bus_errors: u64,
@@ -357,6 +381,12 @@ impl DriveMaster {
         if cfg.sdo_timeout_us == 0 || cfg.boot_timeout_us == 0 {
             return Err(field("sdo_timeout_us/boot_timeout_us", "must be positive"));
         }
+        if let Some(o) = cfg.sync_counter
+            && (!(4..=240).contains(&o) || o % 4 != 0)
+        {
+            // A multiple of 4 keeps the echoed counter modulo 4 continuous across the wrap.
+            return Err(field("sync_counter", "must be a multiple of 4 in 4..=240"));
+        }
         let mut by_node = [u8::MAX; 128];
         let mut drives = Vec::with_capacity(cfg.drives.len());
         for (index, s) in cfg.drives.iter().enumerate() {
@@ -411,6 +441,8 @@ impl DriveMaster {
             quick_stop: false,
             cycles: 0,
             last_cycle: Instant::ZERO,
+            sync_counter: 0,
+            sync_times: [Instant::ZERO; 4],
             tx: VecDeque::with_capacity(4 * n + 16),
             tx_dropped: 0,
             bus_errors: 0,
@@ -541,7 +573,16 @@ impl DriveMaster {
             self.push_tx(f);
         }
         if any {
-            self.push_tx(Sync { counter: None }.encode());
+            let counter = self.cfg.sync_counter.map(|o| {
+                self.sync_counter = if self.sync_counter >= o {
+                    1
+                } else {
+                    self.sync_counter + 1
+                };
+                self.sync_times[(self.sync_counter & 3) as usize] = now;
+                self.sync_counter
+            });
+            self.push_tx(Sync { counter }.encode());
             self.cycles += 1;
             self.last_cycle = now;
         }
@@ -887,7 +928,26 @@ impl DriveMaster {
                 return;
             }
         };
-        d.fresh = true;
+        let (sync_echo, stale, sync_at) = match self.cfg.sync_counter {
+            Some(_) => {
+                let echo = (t.statusword >> SYNC_ECHO_SHIFT) as u8 & 3;
+                let last = self.sync_counter & 3;
+                // Up to 3 SYNCs back the time is known; older answers keep the last one's.
+                let back = last.wrapping_sub(echo) & 3;
+                let at = if back == 0 || self.cycles <= back as u64 {
+                    self.last_cycle
+                } else {
+                    self.sync_times[echo as usize]
+                };
+                (Some(echo), back != 0, at)
+            }
+            None => (None, false, self.last_cycle),
+        };
+        if stale {
+            d.errors.stale_feedback += 1;
+        } else {
+            d.fresh = true;
+        }
         let state = State::from_statusword(t.statusword);
         let node = d.setup.node;
         let from = d.state;
@@ -896,7 +956,7 @@ impl DriveMaster {
             drive: i,
             node,
             at: now,
-            sync_at: self.last_cycle,
+            sync_at,
             statusword: t.statusword,
             state,
             torque_permille: t.torque_actual,
@@ -905,6 +965,8 @@ impl DriveMaster {
             position_rad: t.position as f64 * core::f64::consts::TAU
                 / d.setup.counts_per_rev as f64,
             velocity_counts_per_s: t.velocity,
+            sync_echo,
+            stale,
         };
         if from != state {
             self.push_event(MasterEvent::StateChanged {

@@ -730,3 +730,101 @@ fn master_config_errors_name_the_field() {
     bad.rated_torque_mnm = 0;
     assert!(err(MasterConfig::new(vec![bad])).contains("rated_torque_mnm"));
 }
+
+#[test]
+fn sync_counter_echo_tells_a_steady_delay_from_fresh_feedback() {
+    let mut sim = Sim::with(2, |m| m.sync_counter = Some(8), |_| {});
+    sim.boot_and_arm();
+    sim.log.clear();
+    sim.run_ms(10);
+    // SYNC carries 1..=8 and wraps; each TPDO echoes the preceding SYNC's counter mod 4.
+    let mut last = None;
+    let mut syncs = 0;
+    for (_, f) in &sim.log {
+        if f.id() == 0x080 {
+            assert_eq!(f.len(), 1);
+            let c = f.data()[0];
+            if let Some(p) = last {
+                assert_eq!(c, p % 8 + 1, "counter after {p}");
+            }
+            assert!((1..=8).contains(&c));
+            last = Some(c);
+            syncs += 1;
+        } else if f.id() == 0x181 || f.id() == 0x182 {
+            let sw = u16::from_le_bytes([f.data()[0], f.data()[1]]);
+            assert_eq!((sw >> 14) as u8, last.unwrap() & 3, "statusword {sw:04X}");
+            assert_eq!(sw & 0x6F, 0x27, "still Operation Enabled");
+        }
+    }
+    assert_eq!(syncs, 10);
+    let base: Vec<_> = (0..2).map(|i| sim.master.errors(i).unwrap()).collect();
+    assert_eq!((base[0].stale_feedback, base[1].stale_feedback), (0, 0));
+    // A steady 1.5 ms delay on drive 2: every TPDO answers the SYNC before the last one.
+    sim.drives[1].inject_delay_tx(1500);
+    sim.take_events();
+    sim.run_ms(20);
+    let e0 = sim.master.errors(0).unwrap();
+    let e1 = sim.master.errors(1).unwrap();
+    assert_eq!(e0.missed_feedback, base[0].missed_feedback);
+    assert_eq!(e0.stale_feedback, 0);
+    // The SYNC at +1 ms is the first delayed one: the cycles at +2..=+20 ms close without
+    // its answer, and the answers released at +2.5..=+19.5 ms are stale.
+    assert_eq!(e1.missed_feedback - base[1].missed_feedback, 19, "{e1:?}");
+    assert_eq!(e1.stale_feedback, 18, "{e1:?}");
+    let fb: Vec<_> = sim
+        .take_events()
+        .into_iter()
+        .filter_map(|e| match e {
+            MasterEvent::Feedback(f) if f.drive == 1 => Some(f),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(fb.len(), 18);
+    for f in &fb {
+        // `sync_at` is the SYNC the TPDO answers, so the round trip is the real 1.5 ms.
+        assert!(f.stale, "{f:?}");
+        assert_eq!(f.at.micros_since(f.sync_at), 1500, "{f:?}");
+        assert!(f.sync_echo.is_some());
+    }
+    // The delay ends: fresh again (the last delayed TPDO is still stale).
+    sim.drives[1].inject_delay_tx(0);
+    sim.run_ms(3);
+    let before = sim.master.errors(1).unwrap();
+    sim.run_ms(10);
+    let after = sim.master.errors(1).unwrap();
+    assert_eq!(after.missed_feedback, before.missed_feedback);
+    assert_eq!(after.stale_feedback, before.stale_feedback);
+
+    // Without the counter the same steady delay shows only at its onset.
+    let mut sim = Sim::new(2);
+    sim.boot_and_arm();
+    let base = sim.master.errors(1).unwrap();
+    sim.drives[1].inject_delay_tx(1500);
+    sim.run_ms(20);
+    let e = sim.master.errors(1).unwrap();
+    assert!(e.missed_feedback - base.missed_feedback <= 2, "{e:?}");
+    assert_eq!(e.stale_feedback, 0);
+    assert!(sim.log.iter().any(|(_, f)| f.id() == 0x080 && f.is_empty()));
+}
+
+#[test]
+fn sync_counter_overflow_must_be_a_multiple_of_four() {
+    use canopen::master::{DriveMaster, DriveSetup, MasterConfig};
+    let setup = DriveSetup {
+        node: node(1),
+        rated_torque_mnm: RATED_MNM,
+        max_torque_permille: MAX_PERMILLE,
+        counts_per_rev: COUNTS_PER_REV,
+    };
+    for (o, ok) in [(4, true), (240, true), (0, false), (6, false), (244, false)] {
+        let mut c = MasterConfig::new(vec![setup]);
+        c.sync_counter = Some(o);
+        match DriveMaster::new(c) {
+            Ok(_) => assert!(ok, "{o} accepted"),
+            Err(e) => {
+                assert!(!ok, "{o}: {e}");
+                assert!(e.to_string().contains("sync_counter"), "{e}");
+            }
+        }
+    }
+}

@@ -3,16 +3,17 @@
 //! 1 kHz (CLOCK_MONOTONIC).
 //!
 //! The plant steps on its own 1 ms grid; the torque a drive applies at a SYNC is held over the
-//! following steps. (Stepping right after each SYNC put the step between the TPDOs and the
-//! master's read under UML and made answers later.)
+//! following steps. A step is taken in the wake-up of the first SYNC after its slot began,
+//! after the TPDOs went out, so a cycle costs one wake-up (ppoll, one clock read, one
+//! recvmmsg and one sendmmsg per bus); a timer takes the step only when no SYNC comes.
 //!
 //! Wiring: joint `i` is node `i + 1`; joints are split evenly over the interfaces (default
 //! `vcan0` for up to three joints, `vcan0,vcan1` above: nodes 1-3 and 4-6 for six joints).
 //! Each drive's 0x6076 rated torque is the joint's motor torque limit, so 1000 per mille is the
-//! plant's saturation. Between physics steps the process waits on all sockets with `ppoll` and
-//! hands every frame to the drives at once, so a SYNC is answered within microseconds; the
-//! drives apply their latched RPDOs at SYNC and the torque they apply is held by the plant over
-//! the following 1 ms steps (zero-order hold). The plant's quantized encoder angle, filtered
+//! plant's saturation. The process waits on all sockets with `ppoll` and hands every frame to
+//! the drives at once, so a SYNC is answered within microseconds; the drives apply their
+//! latched RPDOs at SYNC and the torque they apply is held by the plant over the following
+//! 1 ms steps (zero-order hold). The plant's quantized encoder angle, filtered
 //! velocity and saturated torque are the drives' 0x6064/0x606C/0x6077.
 //!
 //! Fault injection (`--inject`, repeatable) at a SYNC count of the node's bus or at a time:
@@ -165,6 +166,11 @@ struct TraceRow {
     statusword: u16,
 }
 
+/// Physics step, µs.
+const STEP_US: u64 = 1000;
+/// Steps taken back to back after a stall before the grid restarts.
+const MAX_CATCH_UP: u32 = 5;
+
 struct Joint {
     drive: VirtualDrive,
     bus: usize,
@@ -267,7 +273,9 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     let mut trace: Vec<TraceRow> = Vec::new();
     if args.trace.is_some() {
         let cap = (steps.min(120_000) as usize + 1000) * n;
-        trace.reserve_exact(cap);
+        // Written once here so that recording takes no page faults in the loop.
+        trace.resize(cap, TraceRow::default());
+        trace.clear();
     }
     let refs: Vec<&CanLinux> = buses.iter().collect();
     let mut poller = Poller::new(&refs);
@@ -286,98 +294,105 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     let mut stats = LoopStats::default();
     let mut syncs = vec![0u64; buses.len()];
     let mut tau = vec![0.0; n];
-    let mut next_step = t0.add_micros(1000);
+    let mut next_step = t0.add_micros(STEP_US);
+    let mut steps_done = 0u64;
     let mut last_sync: Option<Instant> = None;
     // One clock read per wake-up: under UML every syscall is a ptrace round trip.
     let mut now = clock::now();
     let mut mask = 0u64;
-    for _ in 0..steps {
-        // Serve the buses until the next physics step is due.
-        loop {
-            for (b, bus) in buses.iter_mut().enumerate() {
-                if mask & (1 << b) == 0 {
-                    continue;
+    loop {
+        for (b, bus) in buses.iter_mut().enumerate() {
+            if mask & (1 << b) == 0 {
+                continue;
+            }
+            while let Some(f) = bus.try_recv().unwrap_or(None) {
+                let is_sync = f.is_data() && f.id() == SYNC_ID;
+                if is_sync {
+                    syncs[b] += 1;
+                    last_sync = Some(now);
+                    apply_injections(&mut injections, &mut joints, now, t0, &syncs);
                 }
-                while let Some(f) = bus.try_recv().unwrap_or(None) {
-                    let is_sync = f.is_data() && f.id() == SYNC_ID;
-                    if is_sync {
-                        syncs[b] += 1;
-                        last_sync = Some(now);
-                        apply_injections(&mut injections, &mut joints, now, t0, &syncs);
+                for (i, j) in joints.iter_mut().enumerate() {
+                    if j.bus != b {
+                        continue;
                     }
-                    for (i, j) in joints.iter_mut().enumerate() {
-                        if j.bus != b {
-                            continue;
-                        }
-                        j.drive.handle_frame(now, &f);
-                        if is_sync && trace.len() < trace.capacity() && args.trace.is_some() {
-                            trace.push(row(i, j, syncs[b], now.micros_since(t0)));
-                        }
+                    j.drive.handle_frame(now, &f);
+                    if is_sync && trace.len() < trace.capacity() && args.trace.is_some() {
+                        trace.push(row(i, j, syncs[b], now.micros_since(t0)));
                     }
                 }
             }
-            mask = 0;
-            for j in &mut joints {
-                if j.drive.poll_timeout().is_some_and(|t| t <= now) {
-                    j.drive.handle_timeout(now);
-                }
-                while j.drive.poll_event().is_some() {
-                    stats.events += 1;
-                }
+        }
+        for j in &mut joints {
+            if j.drive.poll_timeout().is_some_and(|t| t <= now) {
+                j.drive.handle_timeout(now);
             }
-            flush(&mut joints, &mut buses, &mut stats);
+            while j.drive.poll_event().is_some() {
+                stats.events += 1;
+            }
+        }
+        // The answers go out first; the physics runs in the same wake-up, after them.
+        flush(&mut joints, &mut buses, &mut stats);
+        if now >= next_step {
+            let late = now.micros_since(next_step);
+            stats.max_late_us = stats.max_late_us.max(late);
+            if late > STEP_US {
+                stats.late_steps += 1;
+            }
+            apply_injections(&mut injections, &mut joints, now, t0, &syncs);
+            // Every step whose 1 ms slot has begun; after a stall of more than a few steps
+            // the grid restarts rather than rush to catch up.
+            let mut k = 0;
+            while now >= next_step && steps_done < steps && k < MAX_CATCH_UP {
+                for (t, j) in tau.iter_mut().zip(&joints) {
+                    *t = j.drive.applied_torque_nm();
+                }
+                plant.step(&tau, STEP_US as f64 * 1e-6)?;
+                for j in &mut joints {
+                    feed(j, &plant);
+                }
+                next_step = next_step.add_micros(STEP_US);
+                steps_done += 1;
+                k += 1;
+            }
             if now >= next_step {
-                break;
+                stats.restarts += 1;
+                next_step = now.add_micros(STEP_US);
             }
-            let mut deadline = next_step;
-            for j in &joints {
-                if let Some(t) = j.drive.poll_timeout() {
-                    deadline = deadline.min(t);
-                }
-            }
-            mask = poller.wait(deadline.micros_since(now))?;
-            now = clock::now();
+        }
+        if steps_done >= steps {
+            break;
         }
         if let (Some(ms), Some(t)) = (args.exit_after_sync_silence_ms, last_sync)
             && now.micros_since(t) >= ms * 1000
         {
             break;
         }
-        let late = if now >= next_step {
-            now.micros_since(next_step)
+        // While SYNCs come every cycle, a SYNC's wake-up takes the step (one wake-up per
+        // cycle); the timer only fires when a SYNC is a whole period late or absent.
+        let syncing = last_sync.is_some_and(|t| now.micros_since(t) < 2 * STEP_US);
+        let mut deadline = if syncing {
+            next_step.add_micros(STEP_US)
         } else {
-            0
+            next_step
         };
-        stats.max_late_us = stats.max_late_us.max(late);
-        if late > 1000 {
-            stats.late_steps += 1;
+        for j in &joints {
+            if let Some(t) = j.drive.poll_timeout() {
+                deadline = deadline.min(t);
+            }
         }
-        apply_injections(&mut injections, &mut joints, now, t0, &syncs);
-        for (t, j) in tau.iter_mut().zip(&joints) {
-            *t = j.drive.applied_torque_nm();
-        }
-        plant.step(&tau, 1e-3)?;
-        for j in &mut joints {
-            feed(j, &plant);
-        }
-        next_step = next_step.add_micros(1000);
-        let stepped = now;
+        mask = poller.wait(deadline.micros_since(now))?;
         now = clock::now();
-        stats.max_step_us = stats.max_step_us.max(now.micros_since(stepped));
-        // A stall longer than a few cycles: restart the grid rather than rush to catch up.
-        if now.micros_since(next_step) > 5000 {
-            next_step = now.add_micros(1000);
-        }
     }
     flush(&mut joints, &mut buses, &mut stats);
     let mut msg = format!(
         "virtual-drives: done after {:.3} s of plant time; syncs {:?}; steps late >1 ms {}, \
-         max lateness {} us, longest step {} us; drive events {}; tx dropped {}",
+         max lateness {} us, grid restarts {}; drive events {}; tx dropped {}",
         plant.time(),
         syncs,
         stats.late_steps,
         stats.max_late_us,
-        stats.max_step_us,
+        stats.restarts,
         stats.events,
         stats.tx_dropped
     );
@@ -394,8 +409,8 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
 #[derive(Default)]
 struct LoopStats {
     late_steps: u64,
-    /// Longest physics step (plant + feedback), µs.
-    max_step_us: u64,
+    /// Stalls after which the physics grid restarted instead of catching up.
+    restarts: u64,
     max_late_us: u64,
     events: u64,
     tx_dropped: u64,

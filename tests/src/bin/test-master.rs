@@ -62,7 +62,7 @@ struct Args {
 type Res<T> = Result<T, String>;
 
 /// One received feedback, matched to the number of the SYNC it answers.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 struct Fb {
     node: u8,
     sync: u64,
@@ -100,6 +100,26 @@ struct Rig {
     /// Wake-up lateness of the cycle, µs (SYNC jitter).
     cycle_late_us: Vec<u32>,
     check_cycles: bool,
+    /// SYNC slots skipped after a stall (the grid keeps its phase instead of sending a burst
+    /// of SYNCs that no drive could answer in time).
+    skipped_slots: u64,
+    /// Checked cycles that were incomplete: (cycle number, lateness of its closing wake, µs).
+    incomplete: Vec<(u64, u32)>,
+    /// Cycles closed only after yielding the CPU once to a drive that had not run yet.
+    yielded_cycles: u64,
+}
+
+/// An empty Vec whose `cap` elements have been written once, so that pushing in the 1 kHz loop
+/// takes no page faults (each is a ptrace round trip or worse under UML).
+fn touched<T: Copy + Default>(cap: usize) -> Vec<T> {
+    let mut v = vec![T::default(); cap];
+    for x in v.iter_mut() {
+        // A volatile write: `vec![0; n]` alone maps zero pages lazily.
+        // SAFETY: `x` is a valid, aligned, initialized element.
+        unsafe { std::ptr::write_volatile(x, T::default()) };
+    }
+    v.clear();
+    v
 }
 
 fn node(n: u8) -> NodeId {
@@ -148,12 +168,15 @@ impl Rig {
             events: Vec::with_capacity(10_000),
             sdo_results: Vec::new(),
             record_feedback: false,
-            feedback: Vec::with_capacity(200_000),
-            latency_us: Vec::with_capacity(200_000),
+            feedback: touched(200_000),
+            latency_us: touched(200_000),
             cycles_checked: 0,
             cycles_complete: 0,
-            cycle_late_us: Vec::with_capacity(200_000),
+            cycle_late_us: touched(200_000),
             check_cycles: false,
+            skipped_slots: 0,
+            incomplete: Vec::with_capacity(64),
+            yielded_cycles: 0,
         })
     }
 
@@ -211,6 +234,7 @@ impl Rig {
     fn run_until_time(&mut self, until: Instant) -> Res<()> {
         let mut now = clock::now();
         let mut mask = 0u64;
+        let mut yielded = false;
         loop {
             for b in 0..self.buses.len() {
                 if mask & (1 << b) == 0 {
@@ -224,8 +248,23 @@ impl Rig {
                     };
                     self.on_frame(b, now, &f);
                 }
+                self.drain_events(b, now);
             }
             if self.cycling && now >= self.next_cycle {
+                // The cycle ends when the next SYNC goes out. A drive that is runnable but has
+                // not run (the guest was stalled, it woke with this process) gets the CPU once
+                // before that: under SCHED_FIFO of equal priority a yield lets it answer.
+                if !yielded && !self.all_answered() {
+                    yielded = true;
+                    std::thread::yield_now();
+                    mask = self.poller.wait(0).map_err(|e| format!("ppoll: {e}"))?;
+                    now = clock::now();
+                    continue;
+                }
+                if yielded && self.all_answered() {
+                    self.yielded_cycles += 1;
+                }
+                yielded = false;
                 self.cycle(now)?;
             }
             for b in 0..self.buses.len() {
@@ -263,17 +302,24 @@ impl Rig {
         }
     }
 
+    /// Every drive answered the last SYNC of its bus (true before the first SYNC).
+    fn all_answered(&self) -> bool {
+        self.buses.iter().all(|b| {
+            let want = (1u64 << b.nodes.len()) - 1;
+            b.syncs_sent == 0 || b.answered & want == want
+        })
+    }
+
     fn cycle(&mut self, now: Instant) -> Res<()> {
         let late = now.micros_since(self.next_cycle);
         if self.check_cycles {
             self.cycle_late_us.push(late.min(u32::MAX as u64) as u32);
-            let all = self.buses.iter().all(|b| {
-                let want = (1u64 << b.nodes.len()) - 1;
-                b.answered & want == want
-            });
             self.cycles_checked += 1;
-            if all {
+            if self.all_answered() {
                 self.cycles_complete += 1;
+            } else if self.incomplete.len() < self.incomplete.capacity() {
+                let late = late.min(u32::MAX as u64) as u32;
+                self.incomplete.push((self.cycles_checked, late));
             }
         }
         for bus in &mut self.buses {
@@ -282,8 +328,11 @@ impl Rig {
         }
         self.flush()?;
         self.next_cycle = self.next_cycle.add_micros(1000);
-        if now.micros_since(self.next_cycle) > 5000 {
-            self.next_cycle = now.add_micros(1000);
+        if now >= self.next_cycle {
+            // Woken a whole period late: skip the slots that passed rather than catch up.
+            let behind = now.micros_since(self.next_cycle) / 1000 + 1;
+            self.skipped_slots += behind;
+            self.next_cycle = self.next_cycle.add_micros(behind * 1000);
         }
         Ok(())
     }
@@ -824,7 +873,8 @@ fn timing(args: &Args) -> Res<()> {
         .sum();
     println!(
         "timing cycles={} complete={} on_time={on_time:.5} tpdo_latency_p50_us={} \
-         p99_us={} max_us={} sync_late_p50_us={} p99_us={} max_us={} missed_feedback={missed}",
+         p99_us={} max_us={} sync_late_p50_us={} p99_us={} max_us={} missed_feedback={missed} \
+         skipped_slots={} yielded_cycles={}",
         rig.cycles_checked,
         rig.cycles_complete,
         percentile(&mut lat, 0.5),
@@ -833,7 +883,15 @@ fn timing(args: &Args) -> Res<()> {
         percentile(&mut late, 0.5),
         percentile(&mut late, 0.99),
         percentile(&mut late, 1.0),
+        rig.skipped_slots,
+        rig.yielded_cycles,
     );
+    let list: Vec<String> = rig
+        .incomplete
+        .iter()
+        .map(|(c, l)| format!("{c}@{l}"))
+        .collect();
+    println!("incomplete_cycles cycle@late_us={}", list.join(","));
     Ok(())
 }
 
