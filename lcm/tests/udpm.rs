@@ -9,18 +9,40 @@ use lcm::Lcm;
 use lcm::log::LogReader;
 use lcmtypes::channels::HIL_JOINT_STATUS;
 use lcmtypes::hil::{JointCommand, JointStatus};
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// A non-default group/port, so even a leaked packet could not reach a real LCM network.
 const URL: &str = "udpm://239.255.76.99:7699?ttl=0";
 
-/// Handles until `done()` or 10 s pass (a generous upper bound, not a timing assertion).
-fn handle_until(lcm: &mut Lcm, mut done: impl FnMut() -> bool) {
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while !done() && Instant::now() < deadline {
+/// How long any wait may take before the test fails: a generous bound on a loaded machine,
+/// not a timing assertion (every wait ends at its event, usually within milliseconds).
+const DEADLINE: Duration = Duration::from_secs(10);
+
+/// Handles messages until `done()`; fails naming `what` if it has not happened by [`DEADLINE`].
+fn handle_until(lcm: &mut Lcm, what: &str, mut done: impl FnMut() -> bool) {
+    let deadline = Instant::now() + DEADLINE;
+    while !done() {
+        assert!(Instant::now() < deadline, "never handled {what}");
         lcm.handle_timeout(Duration::from_millis(50)).unwrap();
     }
+}
+
+/// UDP datagrams that readers in this network namespace have taken from their sockets:
+/// `InDatagrams` of /proc/net/snmp, which the kernel counts in recvmsg, per namespace.
+fn udp_datagrams_read() -> u64 {
+    let snmp = std::fs::read_to_string("/proc/net/snmp").expect("read /proc/net/snmp");
+    let mut udp = snmp.lines().filter(|l| l.starts_with("Udp:"));
+    let (names, values) = (udp.next(), udp.next());
+    let field = names
+        .and_then(|n| n.split_whitespace().position(|f| f == "InDatagrams"))
+        .expect("Udp: InDatagrams in /proc/net/snmp");
+    values
+        .and_then(|v| v.split_whitespace().nth(field))
+        .and_then(|v| v.parse().ok())
+        .expect("a Udp: InDatagrams value in /proc/net/snmp")
 }
 
 #[test]
@@ -58,7 +80,7 @@ fn udpm_typed_round_trip_between_two_handles() {
     publisher.publish(HIL_JOINT_STATUS, &wrong).unwrap();
     // Packets arrive in order, so once END is dispatched everything before it has been.
     publisher.publish_raw("END", b"end").unwrap();
-    handle_until(&mut subscriber, || *end.lock().unwrap());
+    handle_until(&mut subscriber, "END", || *end.lock().unwrap());
     assert_eq!(*got.lock().unwrap(), sent);
     assert_eq!(subscriber.decode_failures(HIL_JOINT_STATUS), 1);
     let st = subscriber.stats(id).unwrap();
@@ -86,17 +108,32 @@ fn udpm_queue_capacity_drops_new_messages_while_full() {
     let e = end.clone();
     lcm.subscribe_raw("CAP_END", move |_, _| *e.lock().unwrap() = true)
         .unwrap();
+    // liblcm's receive thread enqueues (or drops) in the background, one datagram fully before
+    // it reads the next; dispatching before it has judged all five would free a slot early.
+    // So wait, without dispatching, until it has read all six datagrams: it is this
+    // namespace's only UDP reader, and reading CAP_END means CAP 0..4 have been judged.
+    let read_before = udp_datagrams_read();
     for i in 0..5 {
         lcm.publish("CAP", &Sample::new(i, &[])).unwrap();
     }
-    // liblcm's receive thread enqueues in the background; dispatching before it has seen all
-    // five would free a slot early. Loopback delivers within microseconds, so 500 ms of
-    // settling is ample; the marker then bounds the handling loop without further sleeps.
-    std::thread::sleep(Duration::from_millis(500));
     lcm.publish_raw("CAP_END", b"").unwrap();
-    handle_until(&mut lcm, || *end.lock().unwrap());
-    // Observed with liblcm 1.3.1: udpm keeps capacity + 1 messages (one more than set), and
-    // drops the rest; memq keeps everything.
+    let deadline = Instant::now() + DEADLINE;
+    loop {
+        let read = udp_datagrams_read() - read_before;
+        if read >= 6 {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "liblcm's receive thread read only {read} of 6 datagrams"
+        );
+        // A poll period, not a settling time: the loop ends at the event.
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    // The marker bounds the handling: once it is dispatched, every kept message has been.
+    handle_until(&mut lcm, "CAP_END", || *end.lock().unwrap());
+    // liblcm 1.3.1 keeps a message while a subscription holds <= capacity (lcm.c,
+    // lcm_try_enqueue_message), so udpm keeps capacity + 1 and drops the rest; memq keeps all.
     assert_eq!(*got.lock().unwrap(), vec![0, 1, 2]);
 }
 
@@ -121,22 +158,73 @@ impl Drop for Logger {
 }
 
 /// Channels of the complete events in the log so far (a partly written tail is ignored).
-fn logged_channels(path: &std::path::Path) -> Vec<String> {
+fn logged_channels(path: &Path) -> Vec<String> {
     let Ok(reader) = LogReader::open(path) else {
         return Vec::new();
     };
     reader.map_while(Result::ok).map(|e| e.channel).collect()
 }
 
-/// Waits until `done(channels logged so far)`. lcm-logger only flushes its file when a new
-/// message arrives after the flush interval, so each poll publishes a `PROBE` heartbeat.
+/// An inotify watch on the log's directory, so a wait ends the moment lcm-logger writes.
+struct DirWatch(OwnedFd);
+
+impl DirWatch {
+    fn new(dir: &Path) -> Self {
+        let c_dir = std::ffi::CString::new(dir.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: plain inotify_init1(2); a non-negative result is a new fd we then own.
+        let fd = unsafe { libc::inotify_init1(libc::IN_CLOEXEC | libc::IN_NONBLOCK) };
+        assert!(
+            fd >= 0,
+            "inotify_init1: {}",
+            std::io::Error::last_os_error()
+        );
+        // SAFETY: `fd` was just returned by inotify_init1 and is owned by nothing else.
+        let fd = unsafe { OwnedFd::from_raw_fd(fd) };
+        // SAFETY: a live inotify fd and a NUL-terminated path.
+        let wd = unsafe {
+            libc::inotify_add_watch(
+                fd.as_raw_fd(),
+                c_dir.as_ptr(),
+                libc::IN_MODIFY | libc::IN_CREATE,
+            )
+        };
+        assert!(
+            wd >= 0,
+            "inotify_add_watch {}: {}",
+            dir.display(),
+            std::io::Error::last_os_error()
+        );
+        DirWatch(fd)
+    }
+
+    /// Waits up to `timeout` for a write in the directory and drains the queued events.
+    fn wait_write(&self, timeout: Duration) {
+        let mut p = libc::pollfd {
+            fd: self.0.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ms = libc::c_int::try_from(timeout.as_millis()).unwrap_or(libc::c_int::MAX);
+        // SAFETY: one valid pollfd.
+        unsafe { libc::poll(&mut p, 1, ms) };
+        let mut buf = [0u8; 4096];
+        // SAFETY: reads into a buffer of the given length; the fd is non-blocking.
+        while unsafe { libc::read(self.0.as_raw_fd(), buf.as_mut_ptr().cast(), buf.len()) } > 0 {}
+    }
+}
+
+/// Waits until `done(channels logged so far)`. lcm-logger writes its file when a message
+/// arrives more than its flush interval (1 ms here) after the last flush, so each round
+/// publishes a `PROBE` and waits for the write it causes; a probe that came too soon is
+/// simply followed by another after 100 ms.
 fn wait_logged(
     lcm: &mut Lcm,
-    path: &std::path::Path,
+    watch: &DirWatch,
+    path: &Path,
     what: &str,
     done: impl Fn(&[String]) -> bool,
 ) {
-    let deadline = Instant::now() + Duration::from_secs(10);
+    let deadline = Instant::now() + DEADLINE;
     loop {
         let chans = logged_channels(path);
         if done(&chans) {
@@ -147,7 +235,7 @@ fn wait_logged(
             "lcm-logger never logged {what}; logged: {chans:?}"
         );
         lcm.publish_raw("PROBE", b"probe").unwrap();
-        std::thread::sleep(Duration::from_millis(20));
+        watch.wait_write(Duration::from_millis(100));
     }
 }
 
@@ -159,9 +247,11 @@ fn lcm_logger_records_rust_publishes() {
     }
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("run.lcmlog");
+    let watch = DirWatch::new(dir.path());
     let mut logger = Logger(
         std::process::Command::new("lcm-logger")
             .arg(format!("--lcm-url={URL}"))
+            .arg("--flush-interval=1")
             .arg("--quiet")
             .arg(&path)
             .stdout(std::process::Stdio::null())
@@ -172,7 +262,7 @@ fn lcm_logger_records_rust_publishes() {
 
     // The logger is ready once a probe shows up in its file.
     let mut lcm = Lcm::open(URL).unwrap();
-    wait_logged(&mut lcm, &path, "a probe", |c| {
+    wait_logged(&mut lcm, &watch, &path, "a probe", |c| {
         c.iter().any(|c| c == "PROBE")
     });
 
@@ -186,12 +276,12 @@ fn lcm_logger_records_rust_publishes() {
             lcm.publish(HIL_JOINT_STATUS, s).unwrap();
         }
         let want = (b + 1) * BATCH;
-        wait_logged(&mut lcm, &path, &format!("{want} messages"), |c| {
+        wait_logged(&mut lcm, &watch, &path, &format!("{want} messages"), |c| {
             c.iter().filter(|c| *c == HIL_JOINT_STATUS).count() >= want
         });
     }
     lcm.publish_raw("LOG_END", b"end").unwrap();
-    wait_logged(&mut lcm, &path, "LOG_END", |c| {
+    wait_logged(&mut lcm, &watch, &path, "LOG_END", |c| {
         c.iter().any(|c| c == "LOG_END")
     });
     let status = logger.stop();
