@@ -30,13 +30,7 @@ fn liblcm_file_writer_is_read_by_rust_reader() {
     assert_eq!(got, sent);
     assert_eq!(events[50].channel, "FILE_OTHER");
     assert_eq!(events[50].decode::<Other>().unwrap(), Other { x: -3 });
-    assert!(
-        events
-            .iter()
-            .enumerate()
-            .all(|(i, e)| e.event_number == i as i64)
-    );
-    assert!(events.windows(2).all(|w| w[0].timestamp <= w[1].timestamp));
+    common::assert_numbered_in_time_order(&events);
 }
 
 #[test]
@@ -92,26 +86,18 @@ fn writer_then_reader_round_trips_and_reuses_buffers() {
     assert_eq!(&bytes[0..4], &SYNC_WORD.to_be_bytes());
     let mut r = LogReader::new(&bytes[..]);
     let mut ev = LogEvent::default();
-    assert!(r.read_event_into(&mut ev).unwrap());
-    assert_eq!(
+    let fields = |ev: &LogEvent| {
         (
             ev.event_number,
             ev.timestamp,
-            ev.channel.as_str(),
-            &ev.data[..]
-        ),
-        (0, 1, "A", &b"hello"[..])
-    );
+            ev.channel.clone(),
+            ev.data.clone(),
+        )
+    };
     assert!(r.read_event_into(&mut ev).unwrap());
-    assert_eq!(
-        (
-            ev.event_number,
-            ev.timestamp,
-            ev.channel.as_str(),
-            ev.data.len()
-        ),
-        (1, 2, "BB", 0)
-    );
+    assert_eq!(fields(&ev), (0, 1, "A".into(), b"hello".to_vec()));
+    assert!(r.read_event_into(&mut ev).unwrap());
+    assert_eq!(fields(&ev), (1, 2, "BB".into(), Vec::new()));
     assert!(!r.read_event_into(&mut ev).unwrap());
     assert_eq!(r.offset(), bytes.len() as u64);
 }

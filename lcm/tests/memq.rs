@@ -2,7 +2,7 @@
 
 mod common;
 
-use common::{Other, Sample};
+use common::{Other, Sample, record_utimes};
 use lcm::{Error, Lcm, Received};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -76,11 +76,7 @@ fn subscribe_into_reuses_one_value() {
 #[test]
 fn wrong_type_publisher_is_counted_per_channel_not_delivered() {
     let mut lcm = Lcm::memq().unwrap();
-    let got: Log<i64> = Arc::default();
-    let g = got.clone();
-    let id = lcm
-        .subscribe::<Sample, _>("JOINT_.*", move |_, m| g.lock().unwrap().push(m.utime))
-        .unwrap();
+    let (id, got) = record_utimes(&mut lcm, "JOINT_.*");
     lcm.publish("JOINT_A", &Other { x: 7 }).unwrap();
     lcm.publish("JOINT_A", &Other { x: 8 }).unwrap();
     lcm.publish("JOINT_B", &Other { x: 9 }).unwrap();
@@ -130,11 +126,7 @@ fn queue_capacity_is_set_per_known_subscription() {
 #[test]
 fn unsubscribe_stops_delivery_and_forgets_the_id() {
     let mut lcm = Lcm::memq().unwrap();
-    let got: Log<i64> = Arc::default();
-    let g = got.clone();
-    let id = lcm
-        .subscribe::<Sample, _>("U", move |_, m| g.lock().unwrap().push(m.utime))
-        .unwrap();
+    let (id, got) = record_utimes(&mut lcm, "U");
     lcm.publish("U", &Sample::new(1, &[])).unwrap();
     drain(&mut lcm);
     lcm.unsubscribe(id).unwrap();
@@ -195,10 +187,7 @@ fn handler_panic_is_caught_and_reported_and_subscription_survives() {
 #[test]
 fn publisher_from_other_threads_goes_through_the_owner() {
     let mut lcm = Lcm::memq().unwrap();
-    let got: Log<i64> = Arc::default();
-    let g = got.clone();
-    lcm.subscribe::<Sample, _>("T", move |_, m| g.lock().unwrap().push(m.utime))
-        .unwrap();
+    let (_, got) = record_utimes(&mut lcm, "T");
     let publisher = lcm.publisher(64);
     let threads: Vec<_> = (0..4)
         .map(|t| {
@@ -301,10 +290,7 @@ fn fileno_becomes_readable_when_a_message_is_queued() {
 #[test]
 fn lcm_moves_to_another_thread() {
     let mut lcm = Lcm::memq().unwrap();
-    let got: Log<i64> = Arc::default();
-    let g = got.clone();
-    lcm.subscribe::<Sample, _>("M", move |_, m| g.lock().unwrap().push(m.utime))
-        .unwrap();
+    let (_, got) = record_utimes(&mut lcm, "M");
     let handle = std::thread::spawn(move || {
         lcm.publish("M", &Sample::new(5, &[])).unwrap();
         drain(&mut lcm)

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{Sample, in_netns, joint_status, require_tool, run_in_netns};
+use common::{Sample, in_netns, joint_status, record_utimes, require_tool, run_in_netns};
 use lcm::Lcm;
 use lcm::log::LogReader;
 use lcmtypes::channels::HIL_JOINT_STATUS;
@@ -98,11 +98,7 @@ fn udpm_queue_capacity_drops_new_messages_while_full() {
         return run_in_netns("udpm_queue_capacity_drops_new_messages_while_full");
     }
     let mut lcm = Lcm::open(URL).unwrap();
-    let got: Arc<Mutex<Vec<i64>>> = Arc::default();
-    let g = got.clone();
-    let id = lcm
-        .subscribe::<Sample, _>("CAP", move |_, m| g.lock().unwrap().push(m.utime))
-        .unwrap();
+    let (id, got) = record_utimes(&mut lcm, "CAP");
     lcm.set_queue_capacity(id, 2).unwrap();
     let end = Arc::new(Mutex::new(false));
     let e = end.clone();
@@ -297,14 +293,7 @@ fn lcm_logger_records_rust_publishes() {
         .map(|e| e.decode::<JointStatus>().unwrap())
         .collect();
     assert_eq!(logged, sent);
-    // Event numbers count up from 0 in steps of 1 and timestamps never go back.
-    assert!(
-        events
-            .iter()
-            .enumerate()
-            .all(|(i, e)| e.event_number == i as i64)
-    );
+    common::assert_numbered_in_time_order(&events);
     assert!(events.iter().filter(|e| e.channel == "PROBE").count() >= 1);
-    assert!(events.windows(2).all(|w| w[0].timestamp <= w[1].timestamp));
     assert_eq!(events.iter().filter(|e| e.channel == "LOG_END").count(), 1);
 }

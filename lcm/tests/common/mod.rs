@@ -1,8 +1,10 @@
-//! Shared test helpers: hand-written message types and the network-namespace re-exec.
+//! Shared test helpers: hand-written message types, the network-namespace re-exec and the
+//! checks every written log must pass.
 #![allow(dead_code)]
 
 use lcmtypes::{DecodeError, EncodeError, Message};
 use std::process::Command;
+use std::sync::{Arc, Mutex};
 
 /// A small hand-encoded message (`int64 utime; int32 n; double values[n];`), standing in for
 /// generated types so the binding is tested independently of the generator.
@@ -94,6 +96,20 @@ impl Sample {
             values: values.to_vec(),
         }
     }
+}
+
+/// Subscribes `pattern` as [`Sample`] and records the `utime` of every delivered message, in
+/// order of delivery.
+pub fn record_utimes(
+    lcm: &mut lcm::Lcm,
+    pattern: &str,
+) -> (lcm::SubscriptionId, Arc<Mutex<Vec<i64>>>) {
+    let got: Arc<Mutex<Vec<i64>>> = Arc::default();
+    let g = got.clone();
+    let id = lcm
+        .subscribe::<Sample, _>(pattern, move |_, m| g.lock().unwrap().push(m.utime))
+        .unwrap();
+    (id, got)
 }
 
 /// A second type with another fingerprint: the "wrong-type publisher".
@@ -208,4 +224,19 @@ pub fn joint_status(i: i64) -> lcmtypes::hil::JointStatus {
         drive_state: vec![lcmtypes::hil::JointStatus::ENABLED; 6],
         fault_code: (0..6).map(|j| (i as i32) * 10 + j).collect(),
     }
+}
+
+/// What lcm-logger and [`lcm::log::LogWriter`] promise of any log: event numbers count up
+/// from 0 in steps of 1, and timestamps never go back.
+pub fn assert_numbered_in_time_order(events: &[lcm::log::LogEvent]) {
+    let numbers: Vec<i64> = events.iter().map(|e| e.event_number).collect();
+    assert!(
+        numbers.iter().enumerate().all(|(i, n)| *n == i as i64),
+        "event numbers {numbers:?}"
+    );
+    assert!(
+        events.windows(2).all(|w| w[0].timestamp <= w[1].timestamp),
+        "timestamps go back: {:?}",
+        events.iter().map(|e| e.timestamp).collect::<Vec<_>>()
+    );
 }
