@@ -73,10 +73,10 @@ fn config_from(dir: &Path, name: &str, edit: impl Fn(String) -> String) -> PathB
     let src = root().join("controller/configs").join(name);
     let text = std::fs::read_to_string(&src).expect("config");
     // Keep robot_dir valid from the temp dir.
-    let robot = root().join("robot-model/robots/m16ib20");
+    let robots = root().join("robot-model/robots");
     let text = text.replace(
-        "robot_dir = \"../../robot-model/robots/m16ib20\"",
-        &format!("robot_dir = {:?}", robot.display().to_string()),
+        "robot_dir = \"../../robot-model/robots/",
+        &format!("robot_dir = \"{}/", robots.display()),
     );
     let p = dir.join(name);
     std::fs::write(&p, edit(text)).expect("write config");
@@ -147,6 +147,7 @@ fn shipped_configs_load() {
         "m16ib_constrained",
         "m16ib_approach_equal",
         "m16ib_approach_x",
+        "planar2dof_constrained",
     ] {
         let p = root()
             .join("controller/configs")
@@ -335,6 +336,150 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
         assert!(applied >= 80, "plans applied {applied}");
         assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
     }
+}
+
+/// Fig 10 through the binary: the planar 2-DOF arm with the constrained optimal KVS follows
+/// sim-plant's PSD beacon in lockstep (QP inline, as in the 6-DOF optimal test).
+#[test]
+fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
+    const T: &str = "lockstep_planar_2dof_follows_the_beacon_within_torque_limits";
+    if !in_netns(T) {
+        return run_in_netns(T);
+    }
+    const SECONDS: f64 = 3.0;
+    let steps = (SECONDS * 1e3) as usize;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_from(dir.path(), "planar2dof_constrained.toml", |t| {
+        t.replace("threaded_qp = true", "threaded_qp = false")
+    });
+    let model = Model::from_robot_dir(root().join("robot-model/robots/planar2dof")).unwrap();
+    let limits: Vec<f64> = model.torque_limits().collect();
+    let tip = model.frame_id("tip").unwrap();
+    let scenario = Scenario::load(&root().join("sim-plant/scenarios/planar2dof_beacon.toml"))
+        .expect("planar scenario");
+    let mut sim = Simulation::from_scenario(&scenario).unwrap();
+    sim.operator(Operator::Arm);
+    let mut lcm = Lcm::open(URL).unwrap();
+    let mut node = PlantNode::new(&mut lcm, sim).unwrap();
+    let cmds: Shared<JointCommand> = Arc::default();
+    let refs: Shared<KvsReference> = Arc::default();
+    let (c2, r2) = (cmds.clone(), refs.clone());
+    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
+        c2.lock().unwrap().push(m)
+    })
+    .unwrap();
+    lcm.subscribe(channels::HIL_KVS_REFERENCE, move |_, m: KvsReference| {
+        r2.lock().unwrap().push(m)
+    })
+    .unwrap();
+    let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
+    node.publish(&mut lcm).unwrap();
+    // Tip-to-beacon distance in the arm's plane after each plant step [m].
+    let mut dist = Vec::with_capacity(steps);
+    let give_up = Instant::now() + Duration::from_secs(120);
+    while dist.len() < steps && Instant::now() < give_up {
+        if node.lockstep_poll(&mut lcm).unwrap() {
+            let b = node.sim().truth().pose.translation.vector;
+            let t = node
+                .sim_mut()
+                .plant_mut()
+                .frame_pose(tip)
+                .translation
+                .vector;
+            dist.push((t.xy() - b.xy()).norm());
+            continue;
+        }
+        if !lcm.handle_timeout(Duration::from_millis(100)).unwrap() {
+            node.publish_status(&mut lcm).unwrap();
+        }
+    }
+    let status = child.wait().unwrap();
+    while lcm.handle_timeout(Duration::from_millis(50)).unwrap() {}
+    let err = stderr_of(&mut child);
+    assert_eq!(
+        dist.len(),
+        steps,
+        "plant stepped {}; controller: {err}",
+        dist.len()
+    );
+    assert!(status.success(), "controller: {err}");
+    let (cmds, refs) = (cmds.lock().unwrap(), refs.lock().unwrap());
+    assert!(
+        cmds.iter()
+            .all(|c| c.num_joints == 2 && c.tau_motor.len() == 2)
+    );
+    let torque = cmds.iter().filter(|c| c.mode == JointCommand::TORQUE);
+    let worst_cmd = torque
+        .flat_map(|c| c.tau_motor.iter().zip(&limits).map(|(t, l)| t.abs() / l))
+        .fold(0.0, f64::max);
+    // Demand over the limit: fraction of references and worst excess [%].
+    let excess: Vec<f64> = refs
+        .iter()
+        .map(|r| {
+            r.tau_demand
+                .iter()
+                .zip(&limits)
+                .map(|(t, l)| (t.abs() / l - 1.0) * 100.0)
+                .fold(f64::MIN, f64::max)
+        })
+        .collect();
+    let over = excess.iter().filter(|e| **e > 0.0).count();
+    let worst_excess = excess.iter().cloned().fold(0.0, f64::max);
+    let last_outside = dist.iter().rposition(|d| *d >= 0.01).map_or(0, |k| k + 1);
+    let tail = &dist[steps - 1000..];
+    let rms = (tail.iter().map(|d| d * d).sum::<f64>() / tail.len() as f64).sqrt();
+    let pe = refs.last().map(|r| r.pose_error).unwrap_or_default();
+    println!(
+        "planar lockstep: {} commands, {} references; start {:.3} m, within 10 mm from {:.3} s, \
+         RMS over the last 1 s {:.2} mm; worst |tau|/limit {worst_cmd:.3}; demand over the \
+         limit on {:.1} % of steps, worst excess {worst_excess:.1} %; last pose_error {pe:?}; \
+         controller: {err}",
+        cmds.len(),
+        refs.len(),
+        dist[0],
+        last_outside as f64 * 1e-3,
+        rms * 1e3,
+        over as f64 / excess.len().max(1) as f64 * 100.0,
+    );
+    assert!(dist[0] > 0.05, "start distance {}", dist[0]);
+    // The library-level Fig 10 test stays within 10 mm from 0.33 s; the binary adds the udpm
+    // camera ordering (a frame may land one cycle later), so allow up to 2 s.
+    assert!(
+        last_outside < 2000,
+        "within 10 mm only from step {last_outside}"
+    );
+    // PSD noise 0.001 at 0.5 m is 0.5 mm; the library test measures 1.6 mm RMS.
+    assert!(rms < 0.005, "RMS {rms} m");
+    assert!(
+        worst_cmd <= 1.0 + 1e-9,
+        "command over the limit: {worst_cmd}"
+    );
+    // "Torque mostly within limits", the library test's bounds.
+    assert!(
+        refs.len() as f64 >= 0.95 * steps as f64,
+        "{} references",
+        refs.len()
+    );
+    assert!(
+        (over as f64) < 0.10 * excess.len() as f64,
+        "demand over on {over} steps"
+    );
+    assert!(worst_excess < 100.0, "worst excess {worst_excess} %");
+    // In-plane error only: z and rotation are not controllable for this arm.
+    assert_eq!(pe[2..], [0.0; 4]);
+    assert!(
+        (pe[0].hypot(pe[1]) - dist[steps - 1]).abs() < 0.02,
+        "{pe:?}"
+    );
+    let applied: u64 = err
+        .split("plans_applied: ")
+        .nth(1)
+        .and_then(|r| r.split(',').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no QP counters in: {err}"));
+    // One plan per 30 Hz frame: 89 in 3 s.
+    assert!(applied >= 80, "plans applied {applied}");
+    assert!(err.contains("camera_dropped: 0"), "{err}");
 }
 
 fn status(seq: i64, session: i64) -> JointStatus {

@@ -41,6 +41,10 @@ pub struct RuntimeConfig {
     pub sensor_offset_m: [f64; 3],
     #[serde(default)]
     pub grasp_orientation: GraspOrientation,
+    /// World height of the plane the beacon moves in [m]: a PSD measures only the direction
+    /// to it, and the planar controller cuts that ray with this plane (Fig 9's beacon).
+    #[serde(default)]
+    pub psd_plane_z_m: Option<f64>,
 }
 
 fn default_stale_ms() -> f64 {
@@ -78,6 +82,9 @@ impl RuntimeConfig {
         }
         if self.sensor_offset_m.iter().any(|v| !v.is_finite()) {
             bail!("field `runtime.sensor_offset_m`: must be finite");
+        }
+        if self.psd_plane_z_m.is_some_and(|z| !z.is_finite()) {
+            bail!("field `runtime.psd_plane_z_m`: must be finite");
         }
         Ok(())
     }
@@ -147,6 +154,7 @@ robot_dir = "robots/m16ib20"
                 "runtime.sensor_offset_m",
             ),
             ("grasp_orientation = \"sideways\"", "grasp_orientation"),
+            ("psd_plane_z_m = inf", "runtime.psd_plane_z_m"),
         ];
         for (line, field) in cases {
             let text = format!("{BASE}{line}\n");

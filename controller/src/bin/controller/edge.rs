@@ -4,7 +4,12 @@
 //!
 //! No allocation per cycle: statuses and camera frames decode in place (`subscribe_into`) and
 //! are copied into fixed-size structs on a bounded channel; outgoing messages are built once
-//! with 6-element vectors and overwritten.
+//! with `num_joints`-element vectors and overwritten.
+//!
+//! The robot comes from `runtime.robot_dir`: a 6-joint model runs the library's 6-DOF
+//! `Controller`, a 2-joint planar arm runs [`PlanarController`] (Fig 10). For the planar arm
+//! `kvs_reference.pose_error` is the tip-to-beacon error in the arm's plane (z and rotation 0):
+//! the beacon moves in a plane above the arm, which the tip can follow but never reach.
 
 use anyhow::Context;
 use crossbeam_channel::{Receiver, Sender};
@@ -22,7 +27,9 @@ use controller::kvs::optimal::OptimalKvsCounters;
 use controller::vsdc::CameraMeasurement;
 
 use crate::config::{BinConfig, GraspOrientation};
+use crate::planar::{PlanarController, PlanarMeasurement};
 
+/// Most joints of a supported robot (the 6-DOF arm); the planar arm uses the first two.
 const N: usize = 6;
 const INBOX: usize = 64;
 
@@ -34,7 +41,7 @@ pub struct RawStatus {
     pub session_id: i64,
     /// Every drive reports ENABLED.
     pub enabled: bool,
-    /// The message had 6 joints and finite values.
+    /// The message had the model's joint count and finite values.
     pub well_formed: bool,
     pub q: [f64; N],
     pub qd: [f64; N],
@@ -48,6 +55,14 @@ struct RawCamera {
     orientation: [f64; 4],
     position_sigma: f64,
     stereo: bool,
+    psd: bool,
+    image_point: [f64; 2],
+}
+
+/// The law the session runs, by the model's joint count.
+enum Law {
+    Arm(Box<Controller>),
+    Planar(Box<PlanarController>),
 }
 
 /// Why the command of a cycle was zero torque.
@@ -74,6 +89,9 @@ pub struct NodeCounters {
     pub camera_used: u64,
     pub inbox_overflow: u64,
     pub resent: u64,
+    /// Camera frames the law cannot use (a PSD point for the 6-DOF law; a PSD point the
+    /// planar law could not place).
+    pub camera_dropped: u64,
 }
 
 /// Compute-time histogram, 1 us bins up to 5 ms (fixed size: no allocation).
@@ -139,7 +157,9 @@ struct Window {
 pub struct ControllerNode {
     cfg: BinConfig,
     model: Model,
-    ctl: Option<Controller>,
+    /// Joints of the model (6 or 2), the length of every joint array on the wire.
+    n: usize,
+    ctl: Option<Law>,
     session: i64,
     rx_status: Receiver<RawStatus>,
     rx_camera: Receiver<RawCamera>,
@@ -148,7 +168,7 @@ pub struct ControllerNode {
     latest: Option<(RawStatus, i64)>,
     /// Lockstep: status seq answered last.
     answered: Option<i64>,
-    pending_camera: Option<CameraMeasurement>,
+    pending_camera: Option<RawCamera>,
     r_grasp: Option<UnitQuaternion<f64>>,
     fk: Data,
     camera_frame: FrameId,
@@ -182,15 +202,20 @@ impl ControllerNode {
     pub fn new(lcm: &mut Lcm, cfg: BinConfig) -> anyhow::Result<Self> {
         let model = Model::from_robot_dir(&cfg.robot_dir)
             .with_context(|| format!("runtime.robot_dir: loading {}", cfg.robot_dir.display()))?;
+        let n = model.nv();
         // Build once now so a bad config fails at start, not at arming.
-        let probe = Controller::new(model.clone(), cfg.controller.clone())?;
-        drop(probe);
+        drop(Self::build_law(&model, &cfg)?);
         let camera_frame = model
             .frame_id(&cfg.controller.camera_frame)
             .context("camera_frame")?;
-        let tool_frame = model
-            .frame_id(&cfg.controller.jacobian.tool_frame)
-            .context("jacobian.tool_frame")?;
+        // The planar arm's tool is its camera frame (the PSD sits on the tip).
+        let tool_frame = if n == 2 {
+            camera_frame
+        } else {
+            model
+                .frame_id(&cfg.controller.jacobian.tool_frame)
+                .context("jacobian.tool_frame")?
+        };
         let (tx, rx_status) = crossbeam_channel::bounded(INBOX);
         let (ctx, rx_camera) = crossbeam_channel::bounded(INBOX);
         let (otx, overflow) = crossbeam_channel::bounded(INBOX);
@@ -198,13 +223,13 @@ impl ControllerNode {
         lcm.subscribe_into(
             channels::HIL_JOINT_STATUS,
             JointStatus {
-                num_joints: N as i32,
-                q_motor: vec![0.0; N],
-                qd_motor: vec![0.0; N],
-                tau_measured: vec![0.0; N],
-                tau_commanded: vec![0.0; N],
-                drive_state: vec![0; N],
-                fault_code: vec![0; N],
+                num_joints: n as i32,
+                q_motor: vec![0.0; n],
+                qd_motor: vec![0.0; n],
+                tau_measured: vec![0.0; n],
+                tau_commanded: vec![0.0; n],
+                drive_state: vec![0; n],
+                fault_code: vec![0; n],
                 ..Default::default()
             },
             move |_, m: &JointStatus| {
@@ -213,12 +238,12 @@ impl ControllerNode {
                     seq: m.seq,
                     session_id: m.session_id,
                     enabled: m.drive_state.iter().all(|&d| d == JointStatus::ENABLED),
-                    well_formed: m.q_motor.len() == N && m.qd_motor.len() == N,
+                    well_formed: m.q_motor.len() == n && m.qd_motor.len() == n,
                     ..Default::default()
                 };
                 if s.well_formed {
-                    s.q.copy_from_slice(&m.q_motor);
-                    s.qd.copy_from_slice(&m.qd_motor);
+                    s.q[..n].copy_from_slice(&m.q_motor);
+                    s.qd[..n].copy_from_slice(&m.qd_motor);
                     s.well_formed = s.q.iter().chain(s.qd.iter()).all(|v| v.is_finite());
                 }
                 push(&tx, &otx, s);
@@ -238,14 +263,17 @@ impl ControllerNode {
                         orientation: m.orientation,
                         position_sigma: m.position_sigma,
                         stereo: m.kind == CameraMsg::STEREO_POSE,
+                        psd: m.kind == CameraMsg::PSD_POINT,
+                        image_point: m.image_point,
                     },
                 );
             },
         )?;
-        let v = || vec![0.0; N];
+        let v = || vec![0.0; n];
         Ok(Self {
             fk: Data::new(&model),
             model,
+            n,
             ctl: None,
             session: 0,
             rx_status,
@@ -259,12 +287,12 @@ impl ControllerNode {
             tool_frame,
             out: ControllerOutputs::default(),
             cmd: JointCommand {
-                num_joints: N as i32,
+                num_joints: n as i32,
                 tau_motor: v(),
                 ..Default::default()
             },
             reference: KvsMsg {
-                num_joints: N as i32,
+                num_joints: n as i32,
                 q_d: v(),
                 qd_d: v(),
                 qdd_d: v(),
@@ -273,8 +301,8 @@ impl ControllerNode {
             },
             estimate: EstimateMsg::default(),
             status: ControllerStatus {
-                num_joints: N as i32,
-                saturation: vec![0; N],
+                num_joints: n as i32,
+                saturation: vec![0; n],
                 ..Default::default()
             },
             seq: 0,
@@ -299,7 +327,38 @@ impl ControllerNode {
 
     /// QP counters of the optimal law in the current session.
     pub fn qp_counters(&self) -> Option<OptimalKvsCounters> {
-        self.ctl.as_ref().and_then(|c| c.optimal_counters())
+        match self.ctl.as_ref()? {
+            Law::Arm(c) => c.optimal_counters(),
+            Law::Planar(p) => Some(p.optimal_counters()),
+        }
+    }
+
+    /// Solve time of the newest QP plan of the session [s], for the optimal law.
+    fn qp_last_solve_time(&self) -> Option<f64> {
+        match self.ctl.as_ref()? {
+            Law::Arm(c) => c.optimal_last_solve_time(),
+            Law::Planar(p) => Some(p.last_solve_time()),
+        }
+    }
+
+    /// The law for the model's joint count (allocates: once per session).
+    fn build_law(model: &Model, cfg: &BinConfig) -> anyhow::Result<Law> {
+        match model.nv() {
+            6 => Ok(Law::Arm(Box::new(Controller::new(
+                model.clone(),
+                cfg.controller.clone(),
+            )?))),
+            2 => Ok(Law::Planar(Box::new(PlanarController::new(
+                model.clone(),
+                &cfg.controller,
+                cfg.runtime.psd_plane_z_m,
+            )?))),
+            n => anyhow::bail!(
+                "runtime.robot_dir: {}: {n} joints; the controller runs the 6-DOF arm or the \
+                 planar 2-DOF arm",
+                cfg.robot_dir.display()
+            ),
+        }
     }
 
     /// Dispatches what liblcm has queued without waiting.
@@ -317,7 +376,7 @@ impl ControllerNode {
             self.latest = Some((s, now_mono_us));
         }
         while let Ok(c) = self.rx_camera.try_recv() {
-            self.pending_camera = Some(self.convert_camera(&c));
+            self.pending_camera = Some(c);
         }
         fresh
     }
@@ -336,8 +395,23 @@ impl ControllerNode {
         }
     }
 
-    /// World rotation of `frame` for motor angles `q`.
+    /// The frame as the planar law takes it: a PSD image point, or a stereo position.
+    fn planar_camera(&self, c: &RawCamera) -> PlanarMeasurement {
+        if c.psd {
+            PlanarMeasurement::Point {
+                capture_us: c.capture_utime,
+                valid: c.valid && c.image_point.iter().all(|v| v.is_finite()),
+                image_point: c.image_point,
+                sigma: c.position_sigma,
+            }
+        } else {
+            PlanarMeasurement::Position(self.convert_camera(c))
+        }
+    }
+
+    /// World rotation of `frame` for motor angles `q` (the first `n` are used).
     fn frame_rotation(&mut self, q: &[f64; N], frame: FrameId) -> Option<UnitQuaternion<f64>> {
+        let q = &q[..self.n];
         forward_kinematics(&self.model, &mut self.fk, q, Coordinates::Motor).ok()?;
         let p = self.fk.frame_placement(frame);
         Some(UnitQuaternion::from_rotation_matrix(
@@ -415,10 +489,7 @@ impl ControllerNode {
         let (status, at) = self.latest.unwrap_or_default();
         if gate == Gate::Running && status.session_id != self.session {
             // New session: a fresh controller (allocates once per arming, not per cycle).
-            self.ctl = Some(Controller::new(
-                self.model.clone(),
-                self.cfg.controller.clone(),
-            )?);
+            self.ctl = Some(Self::build_law(&self.model, &self.cfg)?);
             self.session = status.session_id;
             self.r_grasp = None;
             self.pending_camera = None;
@@ -427,21 +498,44 @@ impl ControllerNode {
         if gate == Gate::Running {
             // Plant time now: the status time plus how long ago it arrived.
             let now_us = status.utime + (now_mono_us - at).max(0);
-            let mut measurement = self.pending_camera.take();
-            if let Some(m) = &mut measurement {
-                self.counters.camera_used += 1;
-                self.regrasp(&status.q, m);
-            }
-            if let Some(ctl) = self.ctl.as_mut() {
-                ctl.step(
-                    now_us,
-                    &ControllerInputs {
-                        q: status.q,
-                        qd: status.qd,
-                        measurement,
-                    },
-                    &mut self.out,
-                );
+            let raw = self.pending_camera.take();
+            match self.ctl.take() {
+                Some(Law::Arm(mut ctl)) => {
+                    let mut measurement = None;
+                    if let Some(c) = raw {
+                        if c.psd {
+                            // A point sensor gives no range: the 6-DOF law cannot place it.
+                            self.counters.camera_dropped += 1;
+                        } else {
+                            let mut m = self.convert_camera(&c);
+                            self.counters.camera_used += 1;
+                            self.regrasp(&status.q, &mut m);
+                            measurement = Some(m);
+                        }
+                    }
+                    ctl.step(
+                        now_us,
+                        &ControllerInputs {
+                            q: status.q,
+                            qd: status.qd,
+                            measurement,
+                        },
+                        &mut self.out,
+                    );
+                    self.ctl = Some(Law::Arm(ctl));
+                }
+                Some(Law::Planar(mut ctl)) => {
+                    let measurement = raw.map(|c| self.planar_camera(&c));
+                    let before = ctl.unplaced_points;
+                    let q = [status.q[0], status.q[1]];
+                    let qd = [status.qd[0], status.qd[1]];
+                    ctl.step(now_us, &q, &qd, measurement, &mut self.out);
+                    let dropped = ctl.unplaced_points - before;
+                    self.counters.camera_dropped += dropped;
+                    self.counters.camera_used += u64::from(measurement.is_some()) - dropped;
+                    self.ctl = Some(Law::Planar(ctl));
+                }
+                None => {}
             }
             if self.out.fault {
                 gate = Gate::Fault;
@@ -472,9 +566,10 @@ impl ControllerNode {
         } else {
             JointCommand::ZERO_TORQUE
         };
+        let n = self.n;
         if torque {
-            self.cmd.tau_motor.copy_from_slice(&self.out.rdc.tau[..N]);
-            let sat = &self.out.rdc.saturated[..N];
+            self.cmd.tau_motor.copy_from_slice(&self.out.rdc.tau[..n]);
+            let sat = &self.out.rdc.saturated[..n];
             if sat.iter().any(|&s| s) {
                 self.counters.saturated_cycles += 1;
             }
@@ -529,16 +624,19 @@ impl ControllerNode {
         let k = &mut self.reference;
         k.utime = s.utime;
         k.seq = self.seq;
-        k.q_d.copy_from_slice(&r.q_d);
-        k.qd_d.copy_from_slice(&r.qd_d);
-        k.qdd_d.copy_from_slice(&r.qdd_d);
+        let n = self.n;
+        k.q_d.copy_from_slice(&r.q_d[..n]);
+        k.qd_d.copy_from_slice(&r.qd_d[..n]);
+        k.qdd_d.copy_from_slice(&r.qdd_d[..n]);
         k.tau_demand
-            .copy_from_slice(&self.out.rdc.tau_unclamped[..N]);
-        // Target minus wrist point, then the rotation from the tool to the target estimate.
+            .copy_from_slice(&self.out.rdc.tau_unclamped[..n]);
+        // Target minus wrist point, then the rotation from the tool to the target estimate
+        // (none for the planar arm: a PSD measures no orientation).
         let dp = -r.wrist_error;
-        let rv = tool.map_or(Vector3::zeros(), |t| {
-            (e.orientation * t.inverse()).scaled_axis()
-        });
+        let rv = match tool {
+            Some(t) if n == N => (e.orientation * t.inverse()).scaled_axis(),
+            _ => Vector3::zeros(),
+        };
         let k = &mut self.reference;
         k.pose_error = [dp.x, dp.y, dp.z, rv.x, rv.y, rv.z];
         lcm.publish(channels::HIL_KVS_REFERENCE, &self.reference)?;
@@ -560,6 +658,7 @@ impl ControllerNode {
 
     fn publish_status(&mut self, lcm: &mut Lcm, s: &RawStatus, gate: Gate) -> anyhow::Result<()> {
         let w = std::mem::take(&mut self.window);
+        let qp = self.qp_counters().zip(self.qp_last_solve_time());
         let st = &mut self.status;
         st.utime = s.utime;
         st.seq = self.status_seq;
@@ -587,10 +686,8 @@ impl ControllerNode {
         st.compute_time_p50_us = self.window_compute.quantile(0.5);
         st.compute_time_p99_us = self.window_compute.quantile(0.99);
         self.window_compute.clear();
-        st.saturation.copy_from_slice(&w.saturation);
-        if let Some(ctl) = &self.ctl
-            && let Some(c) = ctl.optimal_counters()
-        {
+        st.saturation.copy_from_slice(&w.saturation[..self.n]);
+        if let Some((c, solve_s)) = qp {
             let p = self.last_qp;
             st.qp_status = if c.infeasible > p.infeasible {
                 ControllerStatus::QP_INFEASIBLE
@@ -601,7 +698,7 @@ impl ControllerNode {
             } else {
                 st.qp_status
             };
-            let t = ctl.optimal_last_solve_time().unwrap_or(0.0) * 1e6;
+            let t = solve_s * 1e6;
             st.qp_solve_time_us = t;
             st.qp_solve_time_max_us = st.qp_solve_time_max_us.max(t);
             st.qp_fallbacks = c.fallback_steps as i64;

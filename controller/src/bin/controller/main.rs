@@ -17,6 +17,7 @@
 
 mod config;
 mod edge;
+mod planar;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
