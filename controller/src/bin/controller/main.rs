@@ -347,6 +347,12 @@ mod tests {
         }
     }
 
+    /// The planar 2-DOF law (PSD frames, QP on the worker thread) allocates nothing either.
+    #[test]
+    fn realtime_cycle_does_not_allocate_planar() {
+        cycles_do_not_allocate("configs/planar2dof_constrained.toml");
+    }
+
     #[test]
     fn the_counter_counts() {
         assert_eq!(
@@ -360,22 +366,35 @@ mod tests {
         let cfg = config::load(&path).unwrap();
         let optimal = cfg.controller.kvs_law == controller::core::KvsLaw::Optimal;
         let mut lcm = lcm::Lcm::memq().unwrap();
+        let planar = cfg.runtime.psd_plane_z_m.is_some();
         let mut node = ControllerNode::new(&mut lcm, cfg).unwrap();
+        let n = if planar { 2 } else { 6 };
         let mut st = JointStatus {
             session_id: 1,
-            num_joints: 6,
-            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
+            num_joints: n as i32,
+            q_motor: if planar {
+                vec![0.5, 1.0]
+            } else {
+                vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0]
+            },
+            qd_motor: vec![0.0; n],
+            tau_measured: vec![0.0; n],
+            tau_commanded: vec![0.0; n],
+            drive_state: vec![JointStatus::ENABLED; n],
+            fault_code: vec![0; n],
             ..Default::default()
         };
         let mut cam = CameraMeasurement {
             valid: true,
+            kind: if planar {
+                CameraMeasurement::PSD_POINT
+            } else {
+                CameraMeasurement::STEREO_POSE
+            },
             position: [0.05, 0.0, 0.6],
             orientation: [1.0, 0.0, 0.0, 0.0],
+            // PSD: 25 mm from the tip at the 0.5 m plane.
+            image_point: [0.05, -0.05],
             position_sigma: 0.001,
             ..Default::default()
         };
@@ -397,7 +416,7 @@ mod tests {
         let n = counting::count(|| run(&mut lcm, &mut node, 500, 5500));
         let c = node.counters();
         assert_eq!(c.running, 5500, "{c:?}");
-        assert!(c.camera_used > 100, "{c:?}");
+        assert!(c.camera_used > 100 && c.camera_dropped == 0, "{c:?}");
         assert_eq!(n, 0, "{n} allocations in 5000 cycles");
         assert_eq!(node.qp_counters().is_some(), optimal);
         if let Some(q) = node.qp_counters() {
