@@ -6,24 +6,8 @@ use lcmtypes::Message;
 use lcmtypes::hil::JointStatus;
 use std::hint::black_box;
 
-fn joint_status() -> JointStatus {
-    JointStatus {
-        utime: 1_700_000_000_000_000,
-        seq: 42,
-        command_seq: 41,
-        session_id: 7,
-        num_joints: 6,
-        q_motor: vec![0.1, -0.2, 0.3, -0.4, 0.5, -0.6],
-        qd_motor: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0],
-        tau_measured: vec![0.01; 6],
-        tau_commanded: vec![0.02; 6],
-        drive_state: vec![JointStatus::ENABLED; 6],
-        fault_code: vec![0; 6],
-    }
-}
-
 fn bench(c: &mut Criterion) {
-    let msg = joint_status();
+    let msg = JointStatus::with_joints(6);
     let mut buf = vec![0u8; msg.encoded_len()];
     let n = msg.encode(&mut buf).unwrap();
     let mut g = c.benchmark_group("joint_status_6");

@@ -19,19 +19,6 @@ const NETNS_ENV: &str = "LCM_BENCH_IN_NETNS";
 /// Non-default group/port, ttl=0: nothing could reach a real LCM network.
 const UDPM_URL: &str = "udpm://239.255.76.98:7698?ttl=0";
 
-fn joint_status() -> JointStatus {
-    JointStatus {
-        num_joints: 6,
-        q_motor: vec![0.1; 6],
-        qd_motor: vec![0.2; 6],
-        tau_measured: vec![0.3; 6],
-        tau_commanded: vec![0.4; 6],
-        drive_state: vec![JointStatus::ENABLED; 6],
-        fault_code: vec![0; 6],
-        ..Default::default()
-    }
-}
-
 /// A publishing handle, a receiving handle (the same one for memq) and the last seq handled.
 struct Pair {
     publisher: Option<Lcm>,
@@ -57,7 +44,7 @@ impl Pair {
             publisher,
             subscriber,
             last_seq,
-            msg: joint_status(),
+            msg: JointStatus::with_joints(6),
         }
     }
 

@@ -4,24 +4,8 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use lcmtypes::{Message, hil::JointStatus};
 use std::hint::black_box;
 
-fn status6() -> JointStatus {
-    JointStatus {
-        utime: 1_000_000,
-        seq: 1,
-        command_seq: 0,
-        session_id: 3,
-        num_joints: 6,
-        q_motor: vec![0.1; 6],
-        qd_motor: vec![0.2; 6],
-        tau_measured: vec![0.3; 6],
-        tau_commanded: vec![0.4; 6],
-        drive_state: vec![JointStatus::ENABLED; 6],
-        fault_code: vec![0; 6],
-    }
-}
-
 fn bench(c: &mut Criterion) {
-    let s = status6();
+    let s = JointStatus::with_joints(6);
     let mut buf = [0u8; 512];
     let n = s.encode(&mut buf).unwrap();
     c.bench_function("joint_status6/encode", |b| {

@@ -32,6 +32,35 @@ pub mod hil {
     include!(concat!(env!("OUT_DIR"), "/hil.rs"));
 }
 
+impl hil::JointStatus {
+    /// A status of `n` joints: `num_joints = n`, every array it sizes holds `n` zeros
+    /// (`drive_state` is `DISABLED`), the other fields are zero. The shape a 1 kHz loop
+    /// fills in place or `decode_into`s without allocating, and the usual test message.
+    ///
+    /// ```
+    /// use lcmtypes::{Message, hil::JointStatus};
+    /// let s = JointStatus::with_joints(6);
+    /// assert_eq!((s.num_joints, s.q_motor.len(), s.fault_code.len()), (6, 6, 6));
+    /// assert_eq!(s.drive_state, [JointStatus::DISABLED; 6]);
+    /// // 8 fingerprint + 4 * 8 header + 4 num_joints + 6 * (4 * 8 + 1 + 4) arrays.
+    /// assert_eq!(s.encoded_len(), 266);
+    /// ```
+    pub fn with_joints(n: usize) -> Self {
+        let zeros = || vec![0.0; n];
+        Self {
+            // An n past i32::MAX cannot be real; encode reports the mismatch it leaves.
+            num_joints: i32::try_from(n).unwrap_or(i32::MAX),
+            q_motor: zeros(),
+            qd_motor: zeros(),
+            tau_measured: zeros(),
+            tau_commanded: zeros(),
+            drive_state: vec![Self::DISABLED; n],
+            fault_code: vec![0; n],
+            ..Self::default()
+        }
+    }
+}
+
 /// LCM channel names. Each channel carries exactly one type.
 pub mod channels {
     /// `hil::JointCommand`, controller -> plant/bridge, 1 kHz.

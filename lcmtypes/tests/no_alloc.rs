@@ -6,16 +6,7 @@ use lcmtypes::hil::{JointCommand, JointStatus};
 
 #[test]
 fn steady_state_encode_and_decode_into_do_not_allocate() {
-    let mut status = JointStatus {
-        num_joints: 6,
-        q_motor: vec![0.0; 6],
-        qd_motor: vec![0.0; 6],
-        tau_measured: vec![0.0; 6],
-        tau_commanded: vec![0.0; 6],
-        drive_state: vec![JointStatus::ENABLED; 6],
-        fault_code: vec![0; 6],
-        ..Default::default()
-    };
+    let mut status = JointStatus::with_joints(6);
     let mut cmd = JointCommand {
         num_joints: 6,
         tau_motor: vec![0.0; 6],

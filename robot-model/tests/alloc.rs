@@ -1,51 +1,11 @@
-//! Proves that the algorithm calls never allocate, with a counting global allocator.
+//! Proves that the algorithm calls never allocate: `alloc_counter::count` counts the heap
+//! allocations this thread makes while the calls run.
 
 mod common;
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use common::*;
 use nalgebra::{Matrix3, Matrix6xX, Vector3};
 use robot_model::*;
-
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-thread_local! {
-    static ARMED: Cell<bool> = const { Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if ARMED.with(|a| a.get()) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if ARMED.with(|a| a.get()) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
-
-/// Counts the allocations `f` makes on this thread.
-fn count<F: FnMut()>(mut f: F) -> usize {
-    let before = ALLOCS.load(Ordering::SeqCst);
-    ARMED.with(|a| a.set(true));
-    f();
-    ARMED.with(|a| a.set(false));
-    ALLOCS.load(Ordering::SeqCst) - before
-}
 
 #[test]
 fn algorithm_calls_do_not_allocate() {
@@ -59,10 +19,8 @@ fn algorithm_calls_do_not_allocate() {
     let qd = [1.0, -2.0, 3.0, -4.0, 5.0, -6.0];
     let qdd = [0.5; 6];
     let mut fr = [0.0; 6];
-    // Sanity check that the counter works at all.
-    assert!(count(|| drop(std::hint::black_box(vec![1u8; 16]))) >= 1);
     let mut sink = 0.0;
-    let n = count(|| {
+    let n = alloc_counter::count(|| {
         for coords in [Coordinates::Motor, Coordinates::Link] {
             sink += rnea(&model, &mut data, &q, &qd, &qdd, coords).unwrap()[0];
             sink += nonlinear_effects(&model, &mut data, &q, &qd, coords).unwrap()[1];
