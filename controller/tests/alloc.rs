@@ -106,6 +106,62 @@ fn optimal_controller_step_with_worker_does_not_allocate() {
     assert_eq!(n, 0, "{n} allocations in 5000 cycles");
 }
 
+/// The online omega fit (window regression + matrix-exponential rediscretisation at every
+/// fused frame) runs inside the 1 kHz step, so it must not allocate either.
+#[test]
+fn vsdc_with_online_omega_fit_does_not_allocate() {
+    use controller::vsdc::{MotionModel, TargetEstimate, Vsdc, VsdcConfig, VsdcInputs};
+    let w = std::f64::consts::PI;
+    let mut v = Vsdc::new(VsdcConfig {
+        model: MotionModel::DampedOscillator {
+            omega: [0.75 * w; 3],
+            zeta: [0.03; 3],
+            center_psd: 1e-5,
+            accel_psd: 1e-3,
+            estimate_omega: true,
+            fit_window: 60,
+            omega_range: [0.5, 30.0],
+        },
+        ..VsdcConfig::default()
+    })
+    .unwrap();
+    let mut est = TargetEstimate::default();
+    let mut run = |from: i64, to: i64, v: &mut Vsdc| {
+        for k in from..to {
+            let measurement = (k % 33 == 0 && k >= 33).then(|| {
+                let t = (k - 33) as f64 * 1e-3;
+                CameraMeasurement {
+                    capture_us: (k - 33) * 1000,
+                    valid: true,
+                    position: Vector3::new(0.15 * (w * t).cos(), 0.1 * (w * t).sin(), 1.0),
+                    orientation: None,
+                    position_sigma: 0.001,
+                }
+            });
+            let inp = VsdcInputs {
+                camera_pose: nalgebra::Isometry3::identity(),
+                measurement,
+            };
+            v.step(k * 1000, &inp, &mut est);
+        }
+    };
+    run(0, 3000, &mut v);
+    let before = v.counters().omega_fits;
+    ALLOCS.with(|a| a.set(0));
+    COUNT_HERE.with(|c| c.set(true));
+    run(3000, 8000, &mut v);
+    COUNT_HERE.with(|c| c.set(false));
+    let n = ALLOCS.with(|a| a.get());
+    let fits = v.counters().omega_fits - before;
+    assert!(fits > 100, "only {fits} accepted fits");
+    assert_eq!(n, 0, "{n} allocations in 5000 steps with {fits} omega fits");
+    let o = v.omega().unwrap();
+    assert!(
+        (o[0] - w).abs() < 0.02 * w && (o[1] - w).abs() < 0.02 * w,
+        "{o:?}"
+    );
+}
+
 #[test]
 fn counter_sees_allocations() {
     // The harness itself must be able to fail.

@@ -12,17 +12,21 @@
 //! - while measurements are missing or invalid it keeps predicting with growing covariance, flags
 //!   `blind` and, after a configurable blind time, `stop_approaching`;
 //! - [`Vsdc::predict_horizon`] gives the target position/velocity at each of the next N steps,
-//!   which the constrained optimal KVS consumes.
+//!   which the constrained optimal KVS consumes;
+//! - with the damped-oscillator model and `estimate_omega`, each fused frame also refits the
+//!   swing frequency per axis ([`omega`]) and the axis model is rebuilt with it.
 //!
 //! Time is an argument (`now_us`, microseconds); nothing here reads a clock or allocates after
 //! [`Vsdc::new`].
 
 pub mod model;
+pub mod omega;
 
 use nalgebra::{Isometry3, Matrix3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 pub use model::{AxisModel, MotionModel};
+use omega::OmegaFit;
 
 use crate::ConfigError;
 
@@ -126,9 +130,25 @@ impl VsdcConfig {
                 zeta,
                 center_psd,
                 accel_psd,
+                estimate_omega: _,
+                fit_window,
+                omega_range,
             } => {
                 for w in omega {
                     pos("vsdc.model.omega", *w)?;
+                }
+                if !(8..=omega::MAX_WINDOW).contains(fit_window) {
+                    return Err(ConfigError::new(
+                        "vsdc.model.fit_window",
+                        format!("must be in 8..={}, got {fit_window}", omega::MAX_WINDOW),
+                    ));
+                }
+                let [lo, hi] = *omega_range;
+                if !(lo.is_finite() && hi.is_finite() && lo > 0.0 && hi > lo) {
+                    return Err(ConfigError::new(
+                        "vsdc.model.omega_range",
+                        format!("must be [min, max] with 0 < min < max, got {omega_range:?}"),
+                    ));
                 }
                 for z in zeta {
                     if !(z.is_finite() && *z >= 0.0) {
@@ -216,6 +236,8 @@ pub struct VsdcCounters {
     pub invalid: u64,
     pub out_of_window: u64,
     pub gated: u64,
+    /// Online omega fits accepted (summed over the axes).
+    pub omega_fits: u64,
 }
 
 /// Position and velocity of the target at one future control step.
@@ -248,7 +270,13 @@ pub struct Vsdc {
     initialised: bool,
     last_fused_capture_us: i64,
     counters: VsdcCounters,
+    /// The online frequency fit and the omega each axis runs with (oscillator model only).
+    omega_fit: Option<OmegaFit>,
+    omega: [f64; 3],
 }
+
+/// Weight of a new omega fit against the running value: a fit per frame, smoothed over ~3.
+const OMEGA_BLEND: f64 = 0.3;
 
 impl Vsdc {
     /// Build the filter; the ring buffer is allocated here and never again.
@@ -268,7 +296,22 @@ impl Vsdc {
             camera: Isometry3::identity(),
         };
         let ring = vec![empty; cfg.history_steps];
+        let (omega_fit, omega) = match &cfg.model {
+            MotionModel::DampedOscillator {
+                omega,
+                estimate_omega,
+                fit_window,
+                omega_range,
+                ..
+            } => (
+                estimate_omega.then(|| OmegaFit::new(*fit_window, omega_range[0], omega_range[1])),
+                *omega,
+            ),
+            MotionModel::ConstantAcceleration { .. } => (None, [0.0; 3]),
+        };
         Ok(Self {
+            omega_fit,
+            omega,
             cfg,
             axes,
             ring,
@@ -286,6 +329,45 @@ impl Vsdc {
 
     pub fn counters(&self) -> VsdcCounters {
         self.counters
+    }
+
+    /// The swing frequency each axis runs with [rad/s] (oscillator model; fitted online with
+    /// `estimate_omega`), `None` for the constant-acceleration model.
+    pub fn omega(&self) -> Option<[f64; 3]> {
+        matches!(self.cfg.model, MotionModel::DampedOscillator { .. }).then_some(self.omega)
+    }
+
+    /// Feeds a fused world-frame measurement to the omega fit and rebuilds the axes it moves.
+    fn refit_omega(&mut self, capture_us: i64, z: &Vector3<f64>) {
+        let Some(fit) = self.omega_fit.as_mut() else {
+            return;
+        };
+        let MotionModel::DampedOscillator {
+            zeta,
+            center_psd,
+            accel_psd,
+            ..
+        } = self.cfg.model
+        else {
+            return;
+        };
+        fit.push(capture_us, *z);
+        if !fit.ready() {
+            return;
+        }
+        for k in 0..3 {
+            if let Some(w) = fit.fit(k) {
+                self.omega[k] += OMEGA_BLEND * (w - self.omega[k]);
+                self.axes[k] = AxisModel::oscillator(
+                    self.omega[k],
+                    zeta[k],
+                    center_psd,
+                    accel_psd,
+                    self.cfg.dt,
+                );
+                self.counters.omega_fits += 1;
+            }
+        }
     }
 
     fn dt_us(&self) -> i64 {
@@ -438,6 +520,8 @@ impl Vsdc {
             }
         }
         self.ring[i] = upd;
+        // A new omega applies from the capture time on, so it is in place before re-propagating.
+        self.refit_omega(m.capture_us, &z.coords);
         self.repropagate_from(back);
         self.initialised = true;
         self.last_fused_capture_us = self.last_fused_capture_us.max(m.capture_us);

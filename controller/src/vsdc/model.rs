@@ -5,6 +5,8 @@
 //! - damped oscillator: x = [c, d, v] with p = c + d, where c is the slowly drifting swing centre
 //!   (random walk), d the swing displacement with d'' = -omega^2 d - 2 zeta omega d' + noise.
 //!   It "knows" that the target swings: between frames it predicts the curve, not a parabola.
+//!   With `estimate_omega` the VSDC fits omega from the recent measurements (`super::omega`)
+//!   and rebuilds the axis with [`AxisModel::oscillator`]; the configured omega is the start.
 
 use nalgebra::{Matrix3, RowVector3, SMatrix};
 use serde::{Deserialize, Serialize};
@@ -22,7 +24,25 @@ pub enum MotionModel {
         zeta: [f64; 3],
         center_psd: f64,
         accel_psd: f64,
+        /// Fit omega online per axis (the swing frequency depends on the pendulum, which the
+        /// controller does not know); `omega` is then only the initial value.
+        #[serde(default)]
+        estimate_omega: bool,
+        /// Frames in the fit window (60: 2 s at 30 Hz, one swing of a 1 m pendulum).
+        #[serde(default = "default_fit_window")]
+        fit_window: usize,
+        /// Fitted values outside [min, max] are rejected [rad/s].
+        #[serde(default = "default_omega_range")]
+        omega_range: [f64; 2],
     },
+}
+
+fn default_fit_window() -> usize {
+    60
+}
+
+fn default_omega_range() -> [f64; 2] {
+    [0.5, 30.0]
 }
 
 impl Default for MotionModel {
@@ -78,21 +98,23 @@ impl AxisModel {
                 zeta,
                 center_psd,
                 accel_psd,
-            } => {
-                let w = omega[axis];
-                let z = zeta[axis];
-                let a = Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -w * w, -2.0 * z * w);
-                let qc =
-                    Matrix3::from_diagonal(&nalgebra::Vector3::new(*center_psd, 0.0, *accel_psd));
-                let (f, q) = Self::discretise(a, qc, dt);
-                AxisModel {
-                    f,
-                    q,
-                    h_pos: RowVector3::new(1.0, 1.0, 0.0),
-                    h_vel: RowVector3::new(0.0, 0.0, 1.0),
-                    h_acc: RowVector3::new(0.0, -w * w, -2.0 * z * w),
-                }
-            }
+                ..
+            } => Self::oscillator(omega[axis], zeta[axis], *center_psd, *accel_psd, dt),
+        }
+    }
+
+    /// The damped-oscillator axis with natural frequency `w` [rad/s] and damping ratio `z`
+    /// (no allocation: called again whenever the online fit moves omega).
+    pub fn oscillator(w: f64, z: f64, center_psd: f64, accel_psd: f64, dt: f64) -> Self {
+        let a = Matrix3::new(0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -w * w, -2.0 * z * w);
+        let qc = Matrix3::from_diagonal(&nalgebra::Vector3::new(center_psd, 0.0, accel_psd));
+        let (f, q) = Self::discretise(a, qc, dt);
+        AxisModel {
+            f,
+            q,
+            h_pos: RowVector3::new(1.0, 1.0, 0.0),
+            h_vel: RowVector3::new(0.0, 0.0, 1.0),
+            h_acc: RowVector3::new(0.0, -w * w, -2.0 * z * w),
         }
     }
 }
@@ -124,6 +146,9 @@ mod tests {
             zeta: [0.0; 3],
             center_psd: 0.0,
             accel_psd: 0.0,
+            estimate_omega: false,
+            fit_window: 60,
+            omega_range: [0.5, 30.0],
         };
         let dt = 0.25; // quarter period: d -> velocity
         let m = AxisModel::new(&model, 1, dt);

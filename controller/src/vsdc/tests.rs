@@ -2,6 +2,7 @@ use super::*;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
+
 use std::collections::VecDeque;
 
 const DT_US: i64 = 1000;
@@ -27,6 +28,9 @@ fn osc_model() -> MotionModel {
         zeta: [0.03, 0.03, 0.06],
         center_psd: 1e-5,
         accel_psd: 1e-3,
+        estimate_omega: false,
+        fit_window: 60,
+        omega_range: [0.5, 30.0],
     }
 }
 
@@ -334,10 +338,189 @@ fn config_errors_name_the_field() {
             zeta: [0.0; 3],
             center_psd: 1.0,
             accel_psd: 1.0,
+            estimate_omega: true,
+            fit_window: 60,
+            omega_range: [0.5, 30.0],
         },
         ..VsdcConfig::default()
     };
     assert_eq!(bad.validate().unwrap_err().field, "vsdc.model.omega");
+    let osc = |extra: &str| -> VsdcConfig {
+        toml::from_str(&format!(
+            "[model]\nkind = \"damped_oscillator\"\nomega = [3.0, 3.0, 6.0]\n\
+             zeta = [0.03, 0.03, 0.06]\ncenter_psd = 1e-5\naccel_psd = 1e-3\n{extra}"
+        ))
+        .unwrap()
+    };
+    // Defaults: omega fixed unless asked; a 60-frame window.
+    let c = osc("");
+    assert!(matches!(
+        c.model,
+        MotionModel::DampedOscillator {
+            estimate_omega: false,
+            fit_window: 60,
+            ..
+        }
+    ));
+    assert!(Vsdc::new(osc("estimate_omega = true")).unwrap().omega() == Some([3.0, 3.0, 6.0]));
+    for (extra, field) in [
+        ("fit_window = 4", "vsdc.model.fit_window"),
+        ("fit_window = 1000", "vsdc.model.fit_window"),
+        ("omega_range = [2.0, 1.0]", "vsdc.model.omega_range"),
+        ("omega_range = [0.0, 10.0]", "vsdc.model.omega_range"),
+    ] {
+        assert_eq!(osc(extra).validate().unwrap_err().field, field, "{extra}");
+    }
     let parsed: Result<VsdcConfig, _> = toml::from_str("dt = 0.001\nbogus = 1\n");
     assert!(parsed.unwrap_err().to_string().contains("bogus"));
+}
+
+/// Errors of one model on the synthetic swing: the 1 kHz estimate and the N-step prediction.
+struct PredictionResult {
+    /// RMS of the 1 kHz estimate against the truth [mm].
+    estimate_rms_mm: f64,
+    /// RMS over the vision period: at each fused frame (33 ms after its capture), the
+    /// predict_horizon points 1..=33 ms ahead against the truth [mm].
+    horizon_rms_mm: f64,
+    /// Worst horizon point [mm].
+    horizon_max_mm: f64,
+    omega: Option<[f64; 3]>,
+}
+
+/// The swing of `swing()` seen by the 30 Hz camera with 33 ms latency and 2 mm noise; errors
+/// are taken from t = 4 s on (after the 2 s fit window has filled and settled).
+fn predict_run(model: MotionModel) -> PredictionResult {
+    const N: usize = 33;
+    let mut v = Vsdc::new(VsdcConfig {
+        model,
+        ..VsdcConfig::default()
+    })
+    .unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let noise = Normal::new(0.0, 0.002).unwrap();
+    let cam = fixed_camera(0.0);
+    let mut pending: VecDeque<(i64, CameraMeasurement)> = VecDeque::new();
+    let mut est = TargetEstimate::default();
+    let mut horizon = [PredictedPoint::default(); N];
+    let (mut est_sq, mut est_n) = (0.0, 0usize);
+    let (mut hz_sq, mut hz_n, mut hz_max) = (0.0, 0usize, 0.0f64);
+    for k in 0..10_000i64 {
+        let now = k * DT_US;
+        let t = now as f64 * 1e-6;
+        if (k * 30) % 1000 < 30 {
+            let n = Vector3::from_fn(|_, _| noise.sample(&mut rng));
+            let p = cam.inverse() * nalgebra::Point3::from(swing(t));
+            pending.push_back((
+                now + LATENCY_US,
+                CameraMeasurement {
+                    capture_us: now,
+                    valid: true,
+                    position: p.coords + n,
+                    orientation: None,
+                    position_sigma: 0.002,
+                },
+            ));
+        }
+        let measurement = match pending.front() {
+            Some((a, _)) if *a <= now => pending.pop_front().map(|(_, m)| m),
+            _ => None,
+        };
+        v.step(
+            now,
+            &VsdcInputs {
+                camera_pose: cam,
+                measurement,
+            },
+            &mut est,
+        );
+        if t < 4.0 {
+            continue;
+        }
+        let e = (est.position - swing(t)).norm() * 1e3;
+        est_sq += e * e;
+        est_n += 1;
+        if est.outcome == MeasurementOutcome::Fused {
+            v.predict_horizon(&mut horizon);
+            for (i, p) in horizon.iter().enumerate() {
+                let e = (p.position - swing(t + (i + 1) as f64 * 1e-3)).norm() * 1e3;
+                hz_sq += e * e;
+                hz_n += 1;
+                hz_max = hz_max.max(e);
+            }
+        }
+    }
+    PredictionResult {
+        estimate_rms_mm: (est_sq / est_n as f64).sqrt(),
+        horizon_rms_mm: (hz_sq / hz_n as f64).sqrt(),
+        horizon_max_mm: hz_max,
+        omega: v.omega(),
+    }
+}
+
+/// Constant acceleration vs the damped oscillator with the swing frequency known, configured
+/// 25 % low, and configured 25 % low but estimated online.
+#[test]
+fn oscillator_with_online_omega_predicts_the_vision_period_best() {
+    let w = std::f64::consts::TAU * 0.5;
+    let osc = |scale: f64, estimate: bool| {
+        let MotionModel::DampedOscillator {
+            omega,
+            zeta,
+            center_psd,
+            accel_psd,
+            fit_window,
+            omega_range,
+            ..
+        } = osc_model()
+        else {
+            unreachable!()
+        };
+        MotionModel::DampedOscillator {
+            omega: omega.map(|o| o * scale),
+            zeta,
+            center_psd,
+            accel_psd,
+            estimate_omega: estimate,
+            fit_window,
+            omega_range,
+        }
+    };
+    let ca = predict_run(MotionModel::default());
+    let known = predict_run(osc(1.0, false));
+    let wrong = predict_run(osc(0.75, false));
+    let fitted = predict_run(osc(0.75, true));
+    for (name, r) in [
+        ("constant acceleration", &ca),
+        ("oscillator, omega known", &known),
+        ("oscillator, omega 25 % low", &wrong),
+        ("oscillator, omega 25 % low + online fit", &fitted),
+    ] {
+        println!(
+            "VSDC {name}: estimate RMS {:.2} mm; prediction over the vision period RMS {:.2} mm, \
+             max {:.1} mm; omega {:?}",
+            r.estimate_rms_mm, r.horizon_rms_mm, r.horizon_max_mm, r.omega
+        );
+    }
+    let fw = fitted.omega.unwrap();
+    // y swings at w. z (the pendulum arc) swings at 2 w with 5.6 mm amplitude, near the 2 mm
+    // noise, and x does not swing: fits there explain too little and are rejected, so both keep
+    // their configured start value (harmless: their displacement state stays near zero).
+    // Measured: omega_y 3.154 (0.4 % off), x and z unchanged.
+    assert!(
+        (fw[1] - w).abs() < 0.03 * w,
+        "fitted omega_y {} vs {w}",
+        fw[1]
+    );
+    assert_eq!([fw[0], fw[2]], [0.75 * w, 1.5 * w]);
+    // Measured RMS over the vision period: CA 4.68, known 2.16, 25 % low 5.39, fitted 2.22 mm.
+    // The fit recovers what knowing omega gives, and beats both a wrong omega and CA.
+    assert!(
+        fitted.horizon_rms_mm < 1.15 * known.horizon_rms_mm + 0.1,
+        "fitted {} vs known {}",
+        fitted.horizon_rms_mm,
+        known.horizon_rms_mm
+    );
+    assert!(fitted.horizon_rms_mm < 0.8 * wrong.horizon_rms_mm);
+    assert!(known.horizon_rms_mm < ca.horizon_rms_mm);
+    assert!(fitted.horizon_rms_mm < ca.horizon_rms_mm);
 }
