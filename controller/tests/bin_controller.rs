@@ -147,6 +147,7 @@ fn shipped_configs_load() {
         "m16ib_constrained",
         "m16ib_approach_equal",
         "m16ib_approach_x",
+        "m16ib_jacobian_oscillator",
         "planar2dof_constrained",
     ] {
         let p = root()
@@ -186,7 +187,7 @@ fn lockstep_against_sim_plant_converges_within_torque_limits() {
     if !in_netns(T) {
         return run_in_netns(T);
     }
-    lockstep_converges("m16ib_jacobian.toml", false);
+    lockstep_converges("m16ib_jacobian.toml", false, 3.0);
 }
 
 /// Fig 12's optimal law through the binary; the QP inline (`threaded_qp = false`) so the
@@ -197,15 +198,25 @@ fn lockstep_constrained_optimal_converges() {
     if !in_netns(T) {
         return run_in_netns(T);
     }
-    lockstep_converges("m16ib_constrained.toml", true);
+    lockstep_converges("m16ib_constrained.toml", true, 3.0);
 }
 
 /// Messages collected by an LCM handler.
 type Shared<T> = Arc<Mutex<Vec<T>>>;
 
-fn lockstep_converges(name: &str, inline_qp: bool) {
-    const SECONDS: f64 = 3.0;
-    let steps = (SECONDS * 1e3) as u64;
+/// Tracking after convergence of one lockstep run [m].
+#[derive(Debug, Clone, Copy)]
+struct Tracking {
+    /// RMS of |W - target| over the last second.
+    rms_last_1s: f64,
+    /// Max over the last 0.5 s.
+    max_last_half_s: f64,
+}
+
+/// Runs `name` for `seconds` in lockstep against the swinging plant and asserts it converges
+/// within the torque limits.
+fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
+    let steps = (seconds * 1e3) as u64;
     let dir = tempfile::tempdir().unwrap();
     let cfg = config_from(dir.path(), name, |t| {
         let t = t.replace(
@@ -255,7 +266,7 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
         d2.lock().unwrap().push((m.seq, m.tau_demand));
     })
     .unwrap();
-    let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
+    let mut child = spawn_controller(&cfg, "lockstep", seconds);
     node.publish(&mut lcm).unwrap();
     let mut dist = Vec::with_capacity(steps as usize);
     let give_up = Instant::now() + Duration::from_secs(120);
@@ -283,13 +294,17 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
     let worst = seen.iter().map(|c| c.1).fold(0.0, f64::max);
     let tail = &dist[dist.len() - 500..];
     let tail_max = tail.iter().cloned().fold(0.0, f64::max);
+    let last_1s = &dist[dist.len() - 1000..];
+    let rms_1s = (last_1s.iter().map(|d| d * d).sum::<f64>() / last_1s.len() as f64).sqrt();
     let first_in = dist.iter().position(|d| *d < 0.05);
     println!(
         "lockstep {name}: {} commands, {torque} torque; worst |tau|/limit {worst:.3}; start {:.3} m, \
-         first within 50 mm at {first_in:?} ms, max over the last 0.5 s {:.1} mm; controller: {err}",
+         first within 50 mm at {first_in:?} ms, max over the last 0.5 s {:.1} mm, RMS over the \
+         last 1 s {:.1} mm; controller: {err}",
         seen.len(),
         dist[0],
-        tail_max * 1e3
+        tail_max * 1e3,
+        rms_1s * 1e3
     );
     assert!(seen.iter().all(|c| c.2), "non-finite torque");
     // kvs_reference.tau_demand is the RDC torque before the clamp: the command is its clamp.
@@ -336,6 +351,34 @@ fn lockstep_converges(name: &str, inline_qp: bool) {
         assert!(applied >= 80, "plans applied {applied}");
         assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
     }
+    Tracking {
+        rms_last_1s: rms_1s,
+        max_last_half_s: tail_max,
+    }
+}
+
+/// The plant's pendulum (1 m: omega = 3.13 rad/s) tracked with the damped-oscillator VSDC
+/// started at a 25 % low omega and fitting it online, against constant acceleration.
+#[test]
+fn lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing() {
+    const T: &str = "lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing";
+    if !in_netns(T) {
+        return run_in_netns(T);
+    }
+    let ca = lockstep_converges("m16ib_jacobian.toml", false, 6.0);
+    let osc = lockstep_converges("m16ib_jacobian_oscillator.toml", false, 6.0);
+    println!("lockstep tracking: constant acceleration {ca:?}, oscillator + omega fit {osc:?}");
+    // Measured over 5-6 s: RMS 17.7 mm (CA) vs 6.3 mm; max over 5.5-6 s 25.5 vs 8.5 mm. The fit
+    // needs its 2 s window first, so the gain shows late in the run, not in the 3 s tests.
+    assert!(
+        osc.rms_last_1s < 0.6 * ca.rms_last_1s,
+        "oscillator {osc:?} vs CA {ca:?}"
+    );
+    assert!(osc.rms_last_1s < 0.010, "{osc:?}");
+    assert!(
+        osc.max_last_half_s < ca.max_last_half_s,
+        "{osc:?} vs {ca:?}"
+    );
 }
 
 /// Fig 10 through the binary: the planar 2-DOF arm with the constrained optimal KVS follows
