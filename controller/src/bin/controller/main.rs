@@ -347,6 +347,80 @@ mod tests {
         }
     }
 
+    /// A PSD frame carries no range: the 6-DOF law drops it, counts it, and keeps running.
+    #[test]
+    fn psd_frames_are_dropped_by_the_6dof_law() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap()).unwrap();
+        let st = JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        for k in 0..100 {
+            let s = JointStatus {
+                seq: k,
+                utime: k * 1000,
+                ..st.clone()
+            };
+            lcm.publish(channels::HIL_JOINT_STATUS, &s).unwrap();
+            if k % 33 == 10 {
+                let psd = CameraMeasurement {
+                    valid: true,
+                    kind: CameraMeasurement::PSD_POINT,
+                    capture_utime: (k - 10) * 1000,
+                    image_point: [0.1, 0.0],
+                    ..Default::default()
+                };
+                lcm.publish(channels::HIL_CAMERA, &psd).unwrap();
+            }
+            node.realtime_cycle(&mut lcm, k * 1000).unwrap();
+        }
+        let c = node.counters();
+        assert_eq!((c.camera_dropped, c.camera_used), (3, 0), "{c:?}");
+        assert_eq!(c.running, 100, "{c:?}");
+    }
+
+    /// A status whose joint count is not the model's is malformed: zero torque, counted.
+    #[test]
+    fn status_with_the_wrong_joint_count_is_malformed() {
+        let path =
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/planar2dof_constrained.toml");
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap()).unwrap();
+        let six = JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.1; 6],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        for k in 0..10 {
+            lcm.publish(
+                channels::HIL_JOINT_STATUS,
+                &JointStatus {
+                    seq: k,
+                    ..six.clone()
+                },
+            )
+            .unwrap();
+            node.realtime_cycle(&mut lcm, k * 1000).unwrap();
+        }
+        let c = node.counters();
+        assert_eq!((c.malformed, c.running), (10, 0), "{c:?}");
+    }
+
     /// The planar 2-DOF law (PSD frames, QP on the worker thread) allocates nothing either.
     #[test]
     fn realtime_cycle_does_not_allocate_planar() {
