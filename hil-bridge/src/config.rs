@@ -152,6 +152,11 @@ pub struct Config {
     pub velocity_filter_hz: f64,
     #[serde(default)]
     pub timeouts: Timeouts,
+    /// Record every CAN frame the bridge sends and receives to this file in `candump -L`
+    /// format (the `--candump` option overrides it). Relative paths are relative to the
+    /// bridge's working directory.
+    #[serde(default)]
+    pub candump: Option<std::path::PathBuf>,
     #[serde(rename = "bus")]
     pub buses: Vec<BusConfig>,
     #[serde(rename = "joint")]
@@ -225,6 +230,13 @@ impl Config {
         }
         if t.sdo_timeout_ms == 0 {
             return Err(field("timeouts.sdo_timeout_ms", "must be positive"));
+        }
+        if self
+            .candump
+            .as_ref()
+            .is_some_and(|p| p.as_os_str().is_empty())
+        {
+            return Err(field("candump", "must not be empty (leave it out instead)"));
         }
         if self.buses.is_empty() {
             return Err(field("bus", "at least one [[bus]] is needed"));
@@ -414,5 +426,16 @@ mod tests {
         assert!(err(&t).contains("timeouts.watchdog_quick_stop_us"));
         let t = format!("[timeouts]\nwatchdog_us = 500\n{TWO_BUSES}");
         assert!(err(&t).contains("timeouts.watchdog_us"));
+    }
+
+    #[test]
+    fn candump_key() {
+        let c = Config::from_toml(&format!("candump = \"run/can.log\"\n{TWO_BUSES}")).unwrap();
+        assert_eq!(
+            c.candump.as_deref(),
+            Some(std::path::Path::new("run/can.log"))
+        );
+        assert_eq!(Config::from_toml(TWO_BUSES).unwrap().candump, None);
+        assert!(err(&format!("candump = \"\"\n{TWO_BUSES}")).contains("`candump`"));
     }
 }

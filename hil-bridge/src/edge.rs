@@ -79,50 +79,46 @@ pub fn joint_status(s: &JointStatus, out: &mut hil::JointStatus) {
     fill(&mut out.fault_code, &s.fault_code, |c| c as i32);
 }
 
-/// The bridge status message; `overruns` comes from the binary's cycle thread.
-pub fn bridge_status(s: &BridgeStatus, overruns: i64) -> hil::BridgeStatus {
-    hil::BridgeStatus {
-        utime: s.at.as_micros() as i64,
-        seq: s.seq,
-        session_id: s.session_id,
-        overruns,
-        num_drives: s.drives.len() as i32,
-        drives: s
-            .drives
-            .iter()
-            .map(|d| hil::DriveStatus {
-                node_id: d.node as i8,
-                joint: d.joint as i32,
-                cia402_state: cia402_code(d.state),
-                statusword: d.statusword as i32,
-                controlword: d.controlword as i32,
-                error_code: d.error_code as i32,
-                heartbeat_age_us: d.heartbeat_age_us.map_or(-1, |a| a as i64),
-                emcy_count: d.emcy_count as i64,
-                pdo_timeouts: d.missed_feedback as i64,
-                sdo_errors: d.sdo_errors as i64,
-            })
-            .collect(),
-        num_buses: s.buses.len() as i32,
-        buses: s
-            .buses
-            .iter()
-            .map(|b| hil::BusStatus {
-                name: b.name.clone(),
-                state: if b.faulted {
-                    hil::BusStatus::BUS_OFF
-                } else if b.error_frames > 0 {
-                    hil::BusStatus::ERROR_WARNING
-                } else {
-                    hil::BusStatus::ERROR_ACTIVE
-                },
-                load: b.measured_load,
-                rx_frames: b.rx_frames as i64,
-                tx_frames: b.tx_frames as i64,
-                error_frames: b.error_frames as i64,
-                tx_dropped: b.tx_dropped as i64,
-            })
-            .collect(),
+/// Writes the bridge status message into `out`; `overruns` comes from the binary's cycle
+/// thread. Reuses `out`'s arrays and strings, so after the first call it does not allocate.
+pub fn bridge_status(s: &BridgeStatus, overruns: i64, out: &mut hil::BridgeStatus) {
+    out.utime = s.at.as_micros() as i64;
+    out.seq = s.seq;
+    out.session_id = s.session_id;
+    out.overruns = overruns;
+    out.num_drives = s.drives.len() as i32;
+    out.drives.resize_with(s.drives.len(), Default::default);
+    for (o, d) in out.drives.iter_mut().zip(&s.drives) {
+        *o = hil::DriveStatus {
+            node_id: d.node as i8,
+            joint: d.joint as i32,
+            cia402_state: cia402_code(d.state),
+            statusword: d.statusword as i32,
+            controlword: d.controlword as i32,
+            error_code: d.error_code as i32,
+            heartbeat_age_us: d.heartbeat_age_us.map_or(-1, |a| a as i64),
+            emcy_count: d.emcy_count as i64,
+            pdo_timeouts: d.missed_feedback as i64,
+            sdo_errors: d.sdo_errors as i64,
+        };
+    }
+    out.num_buses = s.buses.len() as i32;
+    out.buses.resize_with(s.buses.len(), Default::default);
+    for (o, b) in out.buses.iter_mut().zip(&s.buses) {
+        o.name.clear();
+        o.name.push_str(&b.name);
+        o.state = if b.faulted {
+            hil::BusStatus::BUS_OFF
+        } else if b.error_frames > 0 {
+            hil::BusStatus::ERROR_WARNING
+        } else {
+            hil::BusStatus::ERROR_ACTIVE
+        };
+        o.load = b.measured_load;
+        o.rx_frames = b.rx_frames as i64;
+        o.tx_frames = b.tx_frames as i64;
+        o.error_frames = b.error_frames as i64;
+        o.tx_dropped = b.tx_dropped as i64;
     }
 }
 

@@ -1,37 +1,49 @@
 //! `hil-bridge`: LCM joint commands -> CiA 402 drives on SocketCAN -> LCM joint status, 1 kHz.
 //!
-//! Two threads. The cycle thread owns the [`Bridge`] core and the CAN sockets: it sleeps to
-//! absolute CLOCK_MONOTONIC deadlines (`clock_nanosleep(TIMER_ABSTIME)`), runs one cycle
-//! (RPDOs + SYNC on every bus), then serves the sockets with `ppoll` until shortly before
-//! the next deadline, handing finished joint statuses over a bounded channel. It tries
-//! SCHED_FIFO + mlockall and logs when that is not permitted. The main thread owns the LCM
-//! handle (liblcm is used from one thread only): it decodes commands and operator requests
-//! into fixed-size messages for the cycle thread and publishes what comes back. Nothing in
-//! the cycle thread allocates after start-up (messages are `Copy`, buffers preallocated).
+//! One thread does the 1 kHz work, and it is built to make few syscalls: in the UML guest that
+//! runs the vcan tests each syscall is a ptrace round trip (~8 µs) and a wake-up of another
+//! thread costs ~40 µs, so CPU time there is syscalls. The cycle thread owns the [`Bridge`]
+//! core, the CAN sockets, a UDP socket on the LCM group and a publish-only liblcm handle. Each
+//! cycle it:
+//! 1. sleeps to the absolute CLOCK_MONOTONIC deadline (`clock_nanosleep(TIMER_ABSTIME)`) and
+//!    reads the clock once;
+//! 2. asks with one `ppoll(0)` which sockets have input, takes all pending LCM datagrams in
+//!    one `recvmmsg` (joint commands and operator requests; see [`hil_bridge::udpm`] for why
+//!    not liblcm) and the CAN frames that came while it slept;
+//! 3. runs [`Bridge::cycle`] and sends each bus's frames (RPDOs, then SYNC) in one `sendmmsg`;
+//! 4. waits with `ppoll` for the TPDOs (one clock read and one `recvmmsg` per readable bus per
+//!    wake) and publishes the joint status on the liblcm handle as soon as it is complete
+//!    (that handle never subscribes, so liblcm runs no receive thread: one `sendmsg`), then
+//!    sleeps again. The bridge status goes out every `status_period_ms` (10 Hz by default).
+//!
+//! With `--candump FILE` (or the `candump` config key) every frame sent and received is also
+//! written as a `candump -L` line, into preallocated 256 KiB chunks that a writer thread of
+//! normal priority writes to the file. The main thread only logs the core's events (it polls
+//! a channel every 20 ms, so the cycle thread never wakes it). Nothing in the cycle thread
+//! allocates after start-up; it tries SCHED_FIFO + mlockall and logs when that is refused.
 //!
 //! SIGINT/SIGTERM: the cycle thread disarms (zero torque, "disable voltage"), keeps cycling
-//! for `--shutdown-cycles` so the drives receive it, then both threads exit. At exit a table
-//! of cycle statistics is printed (missed cycles, SYNC jitter, SYNC-to-feedback round trip,
-//! fresh-feedback fraction, bus loads).
+//! for `--shutdown-cycles` so the drives receive it, then exits. At exit a table of cycle
+//! statistics is printed (missed cycles, SYNC jitter, SYNC-to-feedback round trip,
+//! fresh-feedback fraction, bus loads, LCM and candump counters).
 
 use anyhow::{Context, bail};
 use can_linux::{CanLinux, Poller, clock};
-use canopen::Instant;
 use canopen::bus::{BusError, CanBus};
 use canopen::master::MasterEvent;
+use canopen::{Frame, Instant};
 use clap::Parser;
-use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
-use hil_bridge::bridge::{BridgeStatus, DriveSummary, JointStatus};
-use hil_bridge::{Bridge, Command, Config, Event, Mode, Operator, edge};
-use lcmtypes::channels;
-use lcmtypes::hil;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use crossbeam_channel::{Receiver, Sender, bounded};
+use hil_bridge::{Bridge, Config, Event, Operator, candump, edge, udpm};
+use lcmtypes::{DecodeError, Message, channels, hil};
+use std::io::Write;
+use std::os::fd::{AsRawFd, FromRawFd, RawFd};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use tracing::{error, info, warn};
 
-/// Largest joint count the fixed-size thread messages carry.
+/// Largest joint count accepted (the UDP receive buffers are sized for it).
 const MAX_JOINTS: usize = 16;
 
 #[derive(Parser, Debug)]
@@ -39,7 +51,7 @@ const MAX_JOINTS: usize = 16;
 struct Args {
     /// Bridge configuration (TOML), see hil-bridge/bridge.toml.
     config: PathBuf,
-    /// liblcm URL.
+    /// liblcm URL (udpm:// only: the bridge receives on the group itself).
     #[arg(long, default_value = lcm::DEFAULT_URL)]
     lcm_url: String,
     /// SCHED_FIFO priority of the cycle thread (0: do not try).
@@ -57,6 +69,10 @@ struct Args {
     /// Only validate the configuration and print the worst-case bus loads.
     #[arg(long)]
     check: bool,
+    /// Record every CAN frame sent and received to FILE in `candump -L` format (overrides
+    /// the config's `candump` key).
+    #[arg(long, value_name = "FILE")]
+    candump: Option<PathBuf>,
 }
 
 static STOP: AtomicBool = AtomicBool::new(false);
@@ -65,90 +81,414 @@ extern "C" fn on_signal(_: libc::c_int) {
     STOP.store(true, Ordering::SeqCst);
 }
 
-/// A joint command as the cycle thread receives it (fixed size, no heap).
-#[derive(Clone, Copy)]
-struct CmdMsg {
-    seq: i64,
-    session_id: i64,
-    mode: Mode,
-    n: usize,
-    tau: [f64; MAX_JOINTS],
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    if let Err(e) = run(Args::parse()) {
+        error!("{e:#}");
+        eprintln!("hil-bridge: {e:#}");
+        std::process::exit(1);
+    }
 }
 
-/// A joint status as the main thread receives it.
-#[derive(Clone, Copy, Default)]
-struct StatusMsg {
-    at: u64,
-    seq: i64,
-    command_seq: i64,
-    session_id: i64,
-    n: usize,
-    q: [f64; MAX_JOINTS],
-    qd: [f64; MAX_JOINTS],
-    tau_meas: [f64; MAX_JOINTS],
-    tau_cmd: [f64; MAX_JOINTS],
-    state: [DriveSummary; MAX_JOINTS],
-    fault: [u16; MAX_JOINTS],
+/// What the cycle thread hands the main thread to log.
+#[derive(Debug)]
+enum Log {
+    Core(Event),
+    /// A datagram on one of our channels that did not decode (counted too).
+    BadMessage {
+        channel: &'static str,
+        error: DecodeError,
+    },
+    UnknownOperator(i8),
+    OperatorRefused(Operator, hil_bridge::bridge::OperatorRefused),
+    PublishFailed(&'static str),
+    Session(i64),
+    AutoArmed(i64),
 }
 
-impl StatusMsg {
-    fn from(s: &JointStatus) -> Self {
-        let n = s.q_motor.len().min(MAX_JOINTS);
-        let mut m = StatusMsg {
-            at: s.at.as_micros(),
-            seq: s.seq,
-            command_seq: s.command_seq,
-            session_id: s.session_id,
-            n,
-            ..Default::default()
+fn run(args: Args) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.config)
+        .with_context(|| format!("reading config {}", args.config.display()))?;
+    let cfg =
+        Config::from_toml(&text).with_context(|| format!("config {}", args.config.display()))?;
+    if cfg.joints.len() > MAX_JOINTS {
+        bail!(
+            "config {}: `joint`: at most {MAX_JOINTS} joints",
+            args.config.display()
+        );
+    }
+    // Session ids rise across restarts: a controller cannot reuse one from an earlier run.
+    let first_session = (clock::now_ns() / 1_000_000) as i64 % (1 << 40) + 1;
+    let bridge = Bridge::new(cfg.clone(), first_session)
+        .with_context(|| format!("config {}", args.config.display()))?;
+    for (name, load) in bridge.worst_case_loads() {
+        info!(bus = name, "worst-case bus load {:.1} %", load * 100.0);
+        if args.check {
+            println!("bus {name}: worst-case load {:.1} %", load * 100.0);
+        }
+    }
+    let endpoint = udpm::parse_url(&args.lcm_url).context("--lcm-url")?;
+    if args.check {
+        return Ok(());
+    }
+    let mut buses = Vec::new();
+    for b in &cfg.buses {
+        buses.push(
+            CanLinux::open(&b.interface, b.fd.is_some())
+                .with_context(|| format!("bus `{}`", b.name))?,
+        );
+    }
+    let rx = UdpmRx::open(endpoint)
+        .with_context(|| format!("LCM receive socket on {}", args.lcm_url))?;
+    // Never subscribed (and never asked for its fileno): liblcm then opens no receive socket.
+    let publisher =
+        lcm::Lcm::open(&args.lcm_url).with_context(|| format!("LCM {}", args.lcm_url))?;
+    let dump = match args.candump.as_ref().or(cfg.candump.as_ref()) {
+        Some(p) => Some(CanDump::create(
+            p,
+            cfg.buses.iter().map(|b| b.interface.clone()).collect(),
+        )?),
+        None => None,
+    };
+
+    // SAFETY: the handler only stores to an atomic.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+
+    let (log_tx, log_rx) = bounded::<Log>(1024);
+    let opts = CycleOpts {
+        rt_priority: args.rt_priority,
+        duration_us: args.duration_s.map(|s| (s * 1e6) as u64),
+        auto_arm: args.auto_arm,
+        shutdown_cycles: args.shutdown_cycles,
+    };
+    let cycle = std::thread::Builder::new()
+        .name("cycle".into())
+        .spawn(move || {
+            cycle_thread(
+                bridge,
+                buses,
+                CycleIo {
+                    rx,
+                    publisher,
+                    dump,
+                    log: log_tx,
+                },
+                opts,
+            )
+        })?;
+    // Poll, do not block: a blocked receiver would make every send of the cycle thread a
+    // futex wake-up.
+    while !cycle.is_finished() {
+        drain_log(&log_rx);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drain_log(&log_rx);
+    let stats = cycle
+        .join()
+        .map_err(|_| anyhow::anyhow!("cycle thread panicked"))??;
+    println!("{stats}");
+    Ok(())
+}
+
+fn drain_log(rx: &Receiver<Log>) {
+    while let Ok(l) = rx.try_recv() {
+        match l {
+            Log::Core(e) => log_event(&e),
+            Log::BadMessage { channel, error } => {
+                warn!(channel, ?error, "undecodable message ignored (counted)")
+            }
+            Log::UnknownOperator(code) => warn!(code, "unknown operator command ignored"),
+            Log::OperatorRefused(op, e) => warn!(?op, "operator command refused: {e}"),
+            Log::PublishFailed(channel) => warn!(channel, "publish failed (counted)"),
+            Log::Session(s) => info!(session = s, "session"),
+            Log::AutoArmed(s) => info!(session = s, "auto-armed"),
+        }
+    }
+}
+
+fn log_event(e: &Event) {
+    match e {
+        Event::SafetyStop(t) => error!(?t, "SAFETY STOP: every drive quick-stopped"),
+        Event::CommandRefused(r) => warn!("command refused: {r}"),
+        Event::CommandClamped {
+            joint,
+            requested_nm,
+        } => {
+            warn!(joint, requested_nm, "command clamped to max_torque_nm")
+        }
+        Event::CommandStale { age_us } => warn!(age_us, "command stream stale: zero torque"),
+        Event::Drive {
+            bus,
+            event: event @ MasterEvent::ConfigFailed { .. },
+        } => error!(bus, ?event, "drive configuration failed"),
+        Event::Drive { bus, event } => info!(bus, ?event, "drive"),
+        other => info!(?other, "bridge"),
+    }
+}
+
+// ------------------------------------------------------------------ LCM receive socket
+
+/// Datagrams taken per `recvmmsg`.
+const RX_BATCH: usize = 16;
+/// Largest datagram kept; a joint command of [`MAX_JOINTS`] is ~200 bytes, larger datagrams
+/// (other channels on the group) are truncated by the kernel and skipped.
+const RX_MTU: usize = 2048;
+
+/// A non-blocking UDP socket joined to the LCM group, as liblcm's own receive socket is set up
+/// (SO_REUSEADDR + SO_REUSEPORT on the group's port, so every process on the host gets a copy).
+struct UdpmRx {
+    sock: std::net::UdpSocket,
+    bufs: Box<[[u8; RX_MTU]; RX_BATCH]>,
+    lens: [usize; RX_BATCH],
+    truncated: u64,
+}
+
+fn os_err(what: &str) -> std::io::Error {
+    let e = std::io::Error::last_os_error();
+    std::io::Error::new(e.kind(), format!("{what}: {e}"))
+}
+
+impl UdpmRx {
+    fn open(ep: udpm::Endpoint) -> std::io::Result<Self> {
+        // SAFETY: plain socket(2); the fd is owned by the UdpSocket below.
+        let fd = unsafe {
+            libc::socket(
+                libc::AF_INET,
+                libc::SOCK_DGRAM | libc::SOCK_NONBLOCK | libc::SOCK_CLOEXEC,
+                0,
+            )
         };
-        m.q[..n].copy_from_slice(&s.q_motor[..n]);
-        m.qd[..n].copy_from_slice(&s.qd_motor[..n]);
-        m.tau_meas[..n].copy_from_slice(&s.tau_measured[..n]);
-        m.tau_cmd[..n].copy_from_slice(&s.tau_commanded[..n]);
-        m.state[..n].copy_from_slice(&s.drive_state[..n]);
-        m.fault[..n].copy_from_slice(&s.fault_code[..n]);
-        m
+        if fd < 0 {
+            return Err(os_err("socket"));
+        }
+        // SAFETY: fd is a fresh socket we own.
+        let sock = unsafe { std::net::UdpSocket::from_raw_fd(fd) };
+        let one: libc::c_int = 1;
+        for (opt, name) in [
+            (libc::SO_REUSEADDR, "SO_REUSEADDR"),
+            (libc::SO_REUSEPORT, "SO_REUSEPORT"),
+        ] {
+            // SAFETY: valid fd and option value of the right size.
+            if unsafe {
+                libc::setsockopt(
+                    fd,
+                    libc::SOL_SOCKET,
+                    opt,
+                    (&one as *const libc::c_int).cast(),
+                    std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+                )
+            } != 0
+            {
+                return Err(os_err(name));
+            }
+        }
+        let addr = libc::sockaddr_in {
+            sin_family: libc::AF_INET as libc::sa_family_t,
+            sin_port: ep.port.to_be(),
+            sin_addr: libc::in_addr {
+                s_addr: libc::INADDR_ANY,
+            },
+            sin_zero: [0; 8],
+        };
+        // SAFETY: valid sockaddr_in of the size given.
+        if unsafe {
+            libc::bind(
+                fd,
+                (&addr as *const libc::sockaddr_in).cast(),
+                std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t,
+            )
+        } != 0
+        {
+            return Err(os_err(&format!("bind to port {}", ep.port)));
+        }
+        sock.join_multicast_v4(&ep.group, &std::net::Ipv4Addr::UNSPECIFIED)
+            .map_err(|e| std::io::Error::new(e.kind(), format!("joining {}: {e}", ep.group)))?;
+        Ok(UdpmRx {
+            sock,
+            bufs: Box::new([[0; RX_MTU]; RX_BATCH]),
+            lens: [0; RX_BATCH],
+            truncated: 0,
+        })
     }
 
-    fn to_core(self, out: &mut JointStatus) {
-        let n = self.n;
-        out.at = Instant::from_micros(self.at);
-        out.seq = self.seq;
-        out.command_seq = self.command_seq;
-        out.session_id = self.session_id;
-        out.q_motor.clear();
-        out.q_motor.extend_from_slice(&self.q[..n]);
-        out.qd_motor.clear();
-        out.qd_motor.extend_from_slice(&self.qd[..n]);
-        out.tau_measured.clear();
-        out.tau_measured.extend_from_slice(&self.tau_meas[..n]);
-        out.tau_commanded.clear();
-        out.tau_commanded.extend_from_slice(&self.tau_cmd[..n]);
-        out.drive_state.clear();
-        out.drive_state.extend_from_slice(&self.state[..n]);
-        out.fault_code.clear();
-        out.fault_code.extend_from_slice(&self.fault[..n]);
+    fn fd(&self) -> RawFd {
+        self.sock.as_raw_fd()
+    }
+
+    /// Takes every pending datagram: one `recvmmsg`, more only while batches come back full.
+    fn drain(&mut self, mut on: impl FnMut(&[u8])) -> std::io::Result<usize> {
+        let mut total = 0;
+        loop {
+            let mut iov: [libc::iovec; RX_BATCH] = [libc::iovec {
+                iov_base: std::ptr::null_mut(),
+                iov_len: 0,
+            }; RX_BATCH];
+            for (v, b) in iov.iter_mut().zip(self.bufs.iter_mut()) {
+                v.iov_base = b.as_mut_ptr().cast();
+                v.iov_len = RX_MTU;
+            }
+            // SAFETY: a zeroed mmsghdr is valid (null name and control, no flags).
+            let mut hdr: [libc::mmsghdr; RX_BATCH] = unsafe { std::mem::zeroed() };
+            for (h, v) in hdr.iter_mut().zip(iov.iter_mut()) {
+                h.msg_hdr.msg_iov = v;
+                h.msg_hdr.msg_iovlen = 1;
+            }
+            // SAFETY: every header points at one iovec into self.bufs, alive for the call.
+            let r = unsafe {
+                libc::recvmmsg(
+                    self.fd(),
+                    hdr.as_mut_ptr(),
+                    RX_BATCH as libc::c_uint,
+                    libc::MSG_DONTWAIT,
+                    std::ptr::null_mut(),
+                )
+            };
+            if r < 0 {
+                let e = std::io::Error::last_os_error();
+                return match e.raw_os_error() {
+                    Some(libc::EAGAIN) | Some(libc::EINTR) => Ok(total),
+                    _ => Err(e),
+                };
+            }
+            let k = r as usize;
+            for (len, h) in self.lens.iter_mut().zip(hdr.iter()).take(k) {
+                *len = if h.msg_hdr.msg_flags & libc::MSG_TRUNC != 0 {
+                    0
+                } else {
+                    h.msg_len as usize
+                };
+            }
+            for i in 0..k {
+                if self.lens[i] == 0 {
+                    self.truncated += 1;
+                } else {
+                    on(&self.bufs[i][..self.lens[i]]);
+                }
+            }
+            total += k;
+            if k < RX_BATCH {
+                return Ok(total);
+            }
+        }
     }
 }
 
-/// Copies a bridge status field by field (derived `clone_from` would reallocate the names).
-fn copy_report(src: &BridgeStatus, dst: &mut BridgeStatus) {
-    dst.at = src.at;
-    dst.seq = src.seq;
-    dst.session_id = src.session_id;
-    dst.latched = src.latched;
-    dst.counters = src.counters;
-    dst.drives.copy_from_slice(&src.drives);
-    for (d, s) in dst.buses.iter_mut().zip(&src.buses) {
-        d.worst_case_load = s.worst_case_load;
-        d.measured_load = s.measured_load;
-        d.rx_frames = s.rx_frames;
-        d.tx_frames = s.tx_frames;
-        d.error_frames = s.error_frames;
-        d.tx_dropped = s.tx_dropped;
-        d.faulted = s.faulted;
+// ------------------------------------------------------------------ candump recorder
+
+/// Size of one candump chunk; at 6 drives on 2 buses the log grows ~0.6 MB/s.
+const CHUNK: usize = 256 * 1024;
+/// Chunks in flight (one being filled, the others queued or being written).
+const CHUNKS: usize = 4;
+
+/// Formats frames into preallocated chunks and hands full chunks to a writer thread.
+struct CanDump {
+    path: PathBuf,
+    ifaces: Vec<String>,
+    buf: Vec<u8>,
+    full: Option<Sender<Vec<u8>>>,
+    empty: Receiver<Vec<u8>>,
+    writer: Option<std::thread::JoinHandle<std::io::Result<u64>>>,
+    lines: u64,
+    /// Frames not recorded because the writer fell behind (every chunk was full).
+    lost: u64,
+}
+
+impl CanDump {
+    fn create(path: &Path, ifaces: Vec<String>) -> anyhow::Result<Self> {
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("--candump: creating {}", path.display()))?;
+        let (full_tx, full_rx) = bounded::<Vec<u8>>(CHUNKS);
+        let (empty_tx, empty_rx) = bounded::<Vec<u8>>(CHUNKS);
+        for _ in 1..CHUNKS {
+            empty_tx
+                .send(Vec::with_capacity(CHUNK))
+                .expect("the pool has room for every chunk");
+        }
+        let writer = std::thread::Builder::new().name("candump".into()).spawn(
+            move || -> std::io::Result<u64> {
+                let mut file = file;
+                let mut bytes = 0u64;
+                for mut chunk in full_rx {
+                    file.write_all(&chunk)?;
+                    bytes += chunk.len() as u64;
+                    chunk.clear();
+                    let _ = empty_tx.try_send(chunk);
+                }
+                file.flush()?;
+                Ok(bytes)
+            },
+        )?;
+        Ok(CanDump {
+            path: path.to_path_buf(),
+            ifaces,
+            buf: Vec::with_capacity(CHUNK),
+            full: Some(full_tx),
+            empty: empty_rx,
+            writer: Some(writer),
+            lines: 0,
+            lost: 0,
+        })
     }
+
+    fn record(&mut self, t_us: u64, bus: usize, f: &Frame) {
+        if self.buf.capacity() - self.buf.len() < candump::MAX_LINE {
+            if let Ok(next) = self.empty.try_recv() {
+                let full = std::mem::replace(&mut self.buf, next);
+                if let Some(tx) = &self.full {
+                    // The channel holds every chunk there is, so this never finds it full;
+                    // a dead writer (write error) is reported by `finish`.
+                    let _ = tx.try_send(full);
+                }
+            } else {
+                self.lost += 1;
+                return;
+            }
+        }
+        candump::write_line(&mut self.buf, t_us, &self.ifaces[bus], f);
+        self.lines += 1;
+    }
+
+    /// Writes what is left and closes the file; returns (lines, lost, bytes written).
+    fn finish(mut self) -> anyhow::Result<(u64, u64, u64)> {
+        if let Some(tx) = self.full.take() {
+            let _ = tx.send(std::mem::take(&mut self.buf));
+        }
+        let bytes = self
+            .writer
+            .take()
+            .map(|w| w.join())
+            .transpose()
+            .map_err(|_| anyhow::anyhow!("candump writer panicked"))?
+            .transpose()
+            .with_context(|| format!("--candump: writing {}", self.path.display()))?
+            .unwrap_or(0);
+        Ok((self.lines, self.lost, bytes))
+    }
+}
+
+// ------------------------------------------------------------------ the cycle thread
+
+struct CycleIo {
+    rx: UdpmRx,
+    publisher: lcm::Lcm,
+    dump: Option<CanDump>,
+    log: Sender<Log>,
+}
+
+struct CycleOpts {
+    rt_priority: i32,
+    duration_us: Option<u64>,
+    auto_arm: bool,
+    shutdown_cycles: u32,
 }
 
 /// Microsecond histogram up to 20 ms, preallocated.
@@ -185,293 +525,6 @@ impl Hist {
     }
 }
 
-/// What the cycle thread shares with the main thread.
-struct Shared {
-    report: Mutex<(bool, BridgeStatus)>,
-    overruns: AtomicU64,
-    done: AtomicBool,
-    /// eventfd the cycle thread writes after queuing a status, to wake the main thread.
-    wake: i32,
-}
-
-fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
-    if let Err(e) = run(Args::parse()) {
-        error!("{e:#}");
-        eprintln!("hil-bridge: {e:#}");
-        std::process::exit(1);
-    }
-}
-
-fn run(args: Args) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(&args.config)
-        .with_context(|| format!("reading config {}", args.config.display()))?;
-    let cfg =
-        Config::from_toml(&text).with_context(|| format!("config {}", args.config.display()))?;
-    if cfg.joints.len() > MAX_JOINTS {
-        bail!(
-            "config {}: `joint`: at most {MAX_JOINTS} joints",
-            args.config.display()
-        );
-    }
-    // Session ids rise across restarts: a controller cannot reuse one from an earlier run.
-    let first_session = (clock::now_ns() / 1_000_000) as i64 % (1 << 40) + 1;
-    let bridge = Bridge::new(cfg.clone(), first_session)
-        .with_context(|| format!("config {}", args.config.display()))?;
-    for (name, load) in bridge.worst_case_loads() {
-        info!(bus = name, "worst-case bus load {:.1} %", load * 100.0);
-        if args.check {
-            println!("bus {name}: worst-case load {:.1} %", load * 100.0);
-        }
-    }
-    if args.check {
-        return Ok(());
-    }
-    let mut buses = Vec::new();
-    for b in &cfg.buses {
-        buses.push(
-            CanLinux::open(&b.interface, b.fd.is_some())
-                .with_context(|| format!("bus `{}`", b.name))?,
-        );
-    }
-    let mut lcm = lcm::Lcm::open(&args.lcm_url).with_context(|| format!("LCM {}", args.lcm_url))?;
-
-    // SAFETY: the handler only stores to an atomic.
-    unsafe {
-        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
-        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
-    }
-
-    let (cmd_tx, cmd_rx) = bounded::<CmdMsg>(64);
-    let (op_tx, op_rx) = bounded::<Operator>(16);
-    let (status_tx, status_rx) = bounded::<StatusMsg>(256);
-    let (event_tx, event_rx) = bounded::<Event>(1024);
-    let n_joints = cfg.joints.len();
-    lcm.subscribe_into(
-        channels::HIL_JOINT_COMMAND,
-        hil::JointCommand {
-            num_joints: n_joints as i32,
-            tau_motor: vec![0.0; n_joints],
-            ..Default::default()
-        },
-        move |_, m: &hil::JointCommand| {
-            let c = edge::command(m);
-            let n = c.tau_motor.len().min(MAX_JOINTS);
-            let mut msg = CmdMsg {
-                seq: c.seq,
-                session_id: c.session_id,
-                mode: c.mode,
-                // Longer than MAX_JOINTS: keep the true length so the core refuses it.
-                n: c.tau_motor.len(),
-                tau: [0.0; MAX_JOINTS],
-            };
-            msg.tau[..n].copy_from_slice(&c.tau_motor[..n]);
-            if let Err(TrySendError::Full(_)) = cmd_tx.try_send(msg) {
-                warn!("command queue full; command dropped");
-            }
-        },
-    )?;
-    lcm.subscribe(
-        channels::HIL_OPERATOR,
-        move |_, m: hil::OperatorCommand| match edge::operator(&m) {
-            Some(op) => {
-                info!(?op, source = m.source, "operator command");
-                let _ = op_tx.try_send(op);
-            }
-            None => warn!(code = m.command, "unknown operator command ignored"),
-        },
-    )?;
-
-    // SAFETY: plain syscall; the fd is closed at exit.
-    let wake = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK) };
-    if wake < 0 {
-        bail!("eventfd: {}", std::io::Error::last_os_error());
-    }
-    let mut report0 = BridgeStatus::default();
-    {
-        // Shape the shared report like the core's (same drive and bus counts, names).
-        let mut probe = Bridge::new(cfg.clone(), 1)?;
-        probe.start(Instant::ZERO);
-        if let Some(r) = probe.poll_bridge_status(Instant::from_micros(u64::MAX / 2)) {
-            report0 = r.clone();
-        }
-    }
-    let shared = Arc::new(Shared {
-        report: Mutex::new((false, report0.clone())),
-        overruns: AtomicU64::new(0),
-        done: AtomicBool::new(false),
-        wake,
-    });
-    let sh = Arc::clone(&shared);
-    let rt = args.rt_priority;
-    let duration_us = args.duration_s.map(|s| (s * 1e6) as u64);
-    let auto_arm = args.auto_arm;
-    let shutdown_cycles = args.shutdown_cycles;
-    let cycle = std::thread::Builder::new()
-        .name("cycle".into())
-        .spawn(move || {
-            let r = cycle_thread(
-                bridge,
-                buses,
-                CycleIo {
-                    cmd_rx,
-                    op_rx,
-                    status_tx,
-                    event_tx,
-                    shared: Arc::clone(&sh),
-                    spare: report0,
-                },
-                CycleOpts {
-                    rt_priority: rt,
-                    duration_us,
-                    auto_arm,
-                    shutdown_cycles,
-                },
-            );
-            sh.done.store(true, Ordering::SeqCst);
-            r
-        })?;
-
-    // The LCM thread is on the 1 kHz path too (commands in, statuses out): below the cycle
-    // thread, above best-effort work, so a busy machine cannot starve it.
-    if args.rt_priority > 1 {
-        if let Err(e) = clock::set_realtime(args.rt_priority - 1) {
-            warn!("LCM thread: SCHED_FIFO not permitted ({e})");
-        }
-    }
-    let mut out = hil::JointStatus::default();
-    let mut core = JointStatus::default();
-    let mut poller = Poller::from_fds(&[lcm.fileno(), wake]);
-    while !shared.done.load(Ordering::SeqCst) {
-        poller.wait(2_000).ok();
-        let mut buf = [0u8; 8];
-        // SAFETY: reads at most 8 bytes into buf; non-blocking.
-        unsafe { libc::read(wake, buf.as_mut_ptr().cast(), 8) };
-        while lcm.handle_timeout(Duration::ZERO).unwrap_or(false) {}
-        while let Ok(m) = status_rx.try_recv() {
-            m.to_core(&mut core);
-            edge::joint_status(&core, &mut out);
-            if let Err(e) = lcm.publish(channels::HIL_JOINT_STATUS, &out) {
-                warn!("publish joint status: {e}");
-            }
-        }
-        let report = {
-            let mut g = shared.report.lock().unwrap_or_else(|p| p.into_inner());
-            if g.0 {
-                g.0 = false;
-                Some(edge::bridge_status(
-                    &g.1,
-                    shared.overruns.load(Ordering::Relaxed) as i64,
-                ))
-            } else {
-                None
-            }
-        };
-        if let Some(r) = report
-            && let Err(e) = lcm.publish(channels::HIL_BRIDGE_STATUS, &r)
-        {
-            warn!("publish bridge status: {e}");
-        }
-        while let Ok(e) = event_rx.try_recv() {
-            log_event(&e);
-        }
-    }
-    while let Ok(e) = event_rx.try_recv() {
-        log_event(&e);
-    }
-    let stats = cycle
-        .join()
-        .map_err(|_| anyhow::anyhow!("cycle thread panicked"))??;
-    // SAFETY: our eventfd.
-    unsafe { libc::close(wake) };
-    println!("{stats}");
-    Ok(())
-}
-
-fn log_event(e: &Event) {
-    match e {
-        Event::SafetyStop(t) => error!(?t, "SAFETY STOP: every drive quick-stopped"),
-        Event::CommandRefused(r) => warn!("command refused: {r}"),
-        Event::CommandClamped {
-            joint,
-            requested_nm,
-        } => {
-            warn!(joint, requested_nm, "command clamped to max_torque_nm")
-        }
-        Event::CommandStale { age_us } => warn!(age_us, "command stream stale: zero torque"),
-        Event::Drive {
-            bus,
-            event: event @ MasterEvent::ConfigFailed { .. },
-        } => error!(bus, ?event, "drive configuration failed"),
-        Event::Drive { bus, event } => info!(bus, ?event, "drive"),
-        other => info!(?other, "bridge"),
-    }
-}
-
-struct CycleIo {
-    cmd_rx: Receiver<CmdMsg>,
-    op_rx: Receiver<Operator>,
-    status_tx: Sender<StatusMsg>,
-    event_tx: Sender<Event>,
-    shared: Arc<Shared>,
-    spare: BridgeStatus,
-}
-
-struct CycleOpts {
-    rt_priority: i32,
-    duration_us: Option<u64>,
-    auto_arm: bool,
-    shutdown_cycles: u32,
-}
-
-/// Reads the buses whose bit is set in `ready` (the poller's mask), runs due timeouts, sends.
-fn service(bridge: &mut Bridge, buses: &mut [CanLinux], ready: u64, now: Instant) {
-    for (i, b) in buses.iter_mut().enumerate() {
-        if ready & (1 << i) == 0 {
-            continue;
-        }
-        loop {
-            match b.try_recv() {
-                Ok(Some(f)) => bridge.handle_frame(now, i, &f),
-                Ok(None) => break,
-                Err(BusError::BusOff) => {
-                    bridge.handle_bus_fault(now, i);
-                    break;
-                }
-                Err(_) => break,
-            }
-        }
-    }
-    if bridge.poll_timeout().is_some_and(|t| t <= now) {
-        bridge.handle_timeout(now);
-    }
-    flush(bridge, buses, now);
-}
-
-fn flush(bridge: &mut Bridge, buses: &mut [CanLinux], now: Instant) {
-    while let Some((b, f)) = bridge.poll_transmit() {
-        match buses[b].send(&f) {
-            Ok(()) => {}
-            Err(BusError::BusOff) => bridge.handle_bus_fault(now, b),
-            // Counted by the adapter (tx_would_block / tx_errors); the next cycle resends.
-            Err(_) => {}
-        }
-    }
-}
-
-/// Wakes the LCM thread (eventfd counter +1; non-blocking).
-fn wake(fd: i32) {
-    let one: u64 = 1;
-    // SAFETY: writes 8 bytes from a valid u64 to our eventfd.
-    unsafe { libc::write(fd, (&one as *const u64).cast(), 8) };
-}
-
 /// Cycle statistics printed at exit.
 struct Stats {
     cycles: u64,
@@ -485,6 +538,13 @@ struct Stats {
     load_sum: Vec<f64>,
     /// (bus, worst case, mean measured).
     loads: Vec<(String, f64, f64)>,
+    lcm_datagrams: u64,
+    lcm_commands: u64,
+    lcm_bad: u64,
+    lcm_truncated: u64,
+    publish_errors: u64,
+    /// (lines, lost, bytes) of the candump log.
+    candump: Option<(u64, u64, u64)>,
 }
 
 impl std::fmt::Display for Stats {
@@ -495,7 +555,7 @@ impl std::fmt::Display for Stats {
             f,
             "missed_cycles     {} ({:.3} %)",
             self.missed,
-            100.0 * self.missed as f64 / self.cycles.max(1) as f64
+            100.0 * self.missed as f64 / (self.cycles + self.missed).max(1) as f64
         )?;
         writeln!(
             f,
@@ -527,7 +587,243 @@ impl std::fmt::Display for Stats {
                 measured * 100.0
             )?;
         }
+        writeln!(
+            f,
+            "lcm_rx            datagrams {} commands {} undecodable {} truncated {} publish_errors {}",
+            self.lcm_datagrams,
+            self.lcm_commands,
+            self.lcm_bad,
+            self.lcm_truncated,
+            self.publish_errors
+        )?;
+        if let Some((lines, lost, bytes)) = self.candump {
+            writeln!(
+                f,
+                "candump           lines {lines} lost {lost} bytes {bytes}"
+            )?;
+        }
         Ok(())
+    }
+}
+
+/// Everything the cycle thread works on besides the core and the sockets.
+struct Cycle {
+    stats: Stats,
+    /// Frames of one flush, per bus (capacity [`can_linux::BATCH`], never grown).
+    tx: Vec<Vec<Frame>>,
+    js: hil::JointStatus,
+    bs: hil::BridgeStatus,
+    cmd: hil::JointCommand,
+    op: hil::OperatorCommand,
+    overruns: u64,
+}
+
+impl Cycle {
+    /// Reads the buses set in `ready` (one `recvmmsg` each) and runs due timeouts.
+    fn service(
+        &mut self,
+        bridge: &mut Bridge,
+        buses: &mut [CanLinux],
+        io: &mut CycleIo,
+        ready: u64,
+        now: Instant,
+    ) {
+        for (i, b) in buses.iter_mut().enumerate() {
+            if ready & (1 << i) == 0 {
+                continue;
+            }
+            loop {
+                match b.try_recv() {
+                    Ok(Some(f)) => {
+                        if let Some(d) = &mut io.dump {
+                            d.record(now.as_micros(), i, &f);
+                        }
+                        bridge.handle_frame(now, i, &f);
+                    }
+                    Ok(None) => break,
+                    Err(BusError::BusOff) => {
+                        bridge.handle_bus_fault(now, i);
+                        break;
+                    }
+                    Err(_) => break,
+                }
+            }
+        }
+        if bridge.poll_timeout().is_some_and(|t| t <= now) {
+            bridge.handle_timeout(now);
+        }
+    }
+
+    /// Sends what the core queued: one `sendmmsg` per bus (in queue order: RPDOs, then SYNC).
+    fn flush(
+        &mut self,
+        bridge: &mut Bridge,
+        buses: &mut [CanLinux],
+        io: &mut CycleIo,
+        now: Instant,
+    ) {
+        // A bus fault found while sending queues quick stops on the other buses: send those too.
+        for _round in 0..4 {
+            let mut any = false;
+            while let Some((b, f)) = bridge.poll_transmit() {
+                if self.tx[b].len() == self.tx[b].capacity() {
+                    self.send_bus(bridge, buses, io, b, now);
+                }
+                self.tx[b].push(f);
+                any = true;
+            }
+            if !any {
+                return;
+            }
+            for b in 0..buses.len() {
+                self.send_bus(bridge, buses, io, b, now);
+            }
+        }
+    }
+
+    fn send_bus(
+        &mut self,
+        bridge: &mut Bridge,
+        buses: &mut [CanLinux],
+        io: &mut CycleIo,
+        b: usize,
+        now: Instant,
+    ) {
+        if self.tx[b].is_empty() {
+            return;
+        }
+        match buses[b].send_batch(&self.tx[b]) {
+            Ok(n) => {
+                if let Some(d) = &mut io.dump {
+                    for f in &self.tx[b][..n] {
+                        d.record(now.as_micros(), b, f);
+                    }
+                }
+            }
+            Err(BusError::BusOff) => bridge.handle_bus_fault(now, b),
+            // Counted by the adapter (tx_would_block / tx_errors); the next cycle resends.
+            Err(_) => {}
+        }
+        self.tx[b].clear();
+    }
+
+    /// Publishes a finished joint status and a due bridge status, forwards the core's events.
+    /// Returns whether the joint status of the SYNC sent at `sync_at` went out.
+    fn publish(
+        &mut self,
+        bridge: &mut Bridge,
+        io: &mut CycleIo,
+        now: Instant,
+        sync_at: Instant,
+    ) -> bool {
+        let mut done = false;
+        if let Some(s) = bridge.poll_joint_status() {
+            self.stats.statuses += 1;
+            if s.fresh.iter().all(|&f| f) {
+                self.stats.fresh += 1;
+                self.stats.rtt.add(s.at.micros_since(s.sync_at));
+            }
+            done = s.sync_at == sync_at;
+            edge::joint_status(s, &mut self.js);
+            if io
+                .publisher
+                .publish(channels::HIL_JOINT_STATUS, &self.js)
+                .is_err()
+            {
+                self.publish_failed(io, channels::HIL_JOINT_STATUS);
+            }
+        }
+        if let Some(r) = bridge.poll_bridge_status(now) {
+            self.stats.reports += 1;
+            for (sum, b) in self.stats.load_sum.iter_mut().zip(&r.buses) {
+                *sum += b.measured_load;
+            }
+            if self.stats.loads.is_empty() {
+                // Once, at the first report (names are needed only for the exit table).
+                self.stats.loads = r
+                    .buses
+                    .iter()
+                    .map(|b| (b.name.clone(), b.worst_case_load, 0.0))
+                    .collect();
+            }
+            edge::bridge_status(r, self.overruns as i64, &mut self.bs);
+            if io
+                .publisher
+                .publish(channels::HIL_BRIDGE_STATUS, &self.bs)
+                .is_err()
+            {
+                self.publish_failed(io, channels::HIL_BRIDGE_STATUS);
+            }
+        }
+        while let Some(e) = bridge.poll_event() {
+            let _ = io.log.try_send(Log::Core(e));
+        }
+        done
+    }
+
+    fn publish_failed(&mut self, io: &mut CycleIo, channel: &'static str) {
+        self.stats.publish_errors += 1;
+        if self.stats.publish_errors == 1 {
+            let _ = io.log.try_send(Log::PublishFailed(channel));
+        }
+    }
+
+    /// Hands every LCM datagram that came in to the core (commands and operator requests, in
+    /// arrival order); `accept` false drops them (shutting down).
+    fn receive_lcm(&mut self, bridge: &mut Bridge, io: &mut CycleIo, now: Instant, accept: bool) {
+        let Cycle { stats, cmd, op, .. } = self;
+        let log = &io.log;
+        let r = io.rx.drain(|d| {
+            stats.lcm_datagrams += 1;
+            let Ok(udpm::Datagram::Message {
+                channel, payload, ..
+            }) = udpm::parse(d)
+            else {
+                return;
+            };
+            if !accept {
+                return;
+            }
+            if channel == channels::HIL_JOINT_COMMAND {
+                stats.lcm_commands += 1;
+                match cmd.decode_into(payload) {
+                    Ok(()) => {
+                        let _ = bridge.handle_command(now, &edge::command(cmd));
+                    }
+                    Err(error) => {
+                        stats.lcm_bad += 1;
+                        let _ = log.try_send(Log::BadMessage {
+                            channel: channels::HIL_JOINT_COMMAND,
+                            error,
+                        });
+                    }
+                }
+            } else if channel == channels::HIL_OPERATOR {
+                match op.decode_into(payload) {
+                    Ok(()) => match edge::operator(op) {
+                        Some(o) => {
+                            if let Err(e) = bridge.handle_operator(now, o) {
+                                let _ = log.try_send(Log::OperatorRefused(o, e));
+                            }
+                        }
+                        None => {
+                            let _ = log.try_send(Log::UnknownOperator(op.command));
+                        }
+                    },
+                    Err(error) => {
+                        stats.lcm_bad += 1;
+                        let _ = log.try_send(Log::BadMessage {
+                            channel: channels::HIL_OPERATOR,
+                            error,
+                        });
+                    }
+                }
+            }
+        });
+        if r.is_err() {
+            self.stats.lcm_bad += 1;
+        }
+        self.stats.lcm_truncated = io.rx.truncated;
     }
 }
 
@@ -546,92 +842,107 @@ fn cycle_thread(
             Err(e) => warn!("SCHED_FIFO/mlockall not permitted ({e}); running best effort"),
         }
     }
+    let nb = buses.len();
     let period_ns = bridge.config().cycle_us as u64 * 1000;
     let margin_ns = 50_000u64.min(period_ns / 4);
-    let fds: Vec<i32> = buses.iter().map(|b| b.raw_fd()).collect();
-    let mut poller = Poller::from_fds(&fds);
-    let mut stats = Stats {
-        cycles: 0,
-        missed: 0,
-        jitter: Hist::new(),
-        rtt: Hist::new(),
-        statuses: 0,
-        fresh: 0,
-        reports: 0,
-        load_sum: vec![0.0; bridge.num_buses()],
-        loads: Vec::new(),
+    let can_fds: Vec<RawFd> = buses.iter().map(|b| b.raw_fd()).collect();
+    let mut can_poll = Poller::from_fds(&can_fds);
+    let mut all_fds = can_fds.clone();
+    all_fds.push(io.rx.fd());
+    let mut all_poll = Poller::from_fds(&all_fds);
+    let can_mask = (1u64 << nb) - 1;
+    let udp_bit = 1u64 << nb;
+    let n = bridge.num_joints();
+    let mut c = Cycle {
+        stats: Stats {
+            cycles: 0,
+            missed: 0,
+            jitter: Hist::new(),
+            rtt: Hist::new(),
+            statuses: 0,
+            fresh: 0,
+            reports: 0,
+            load_sum: vec![0.0; nb],
+            loads: Vec::with_capacity(nb),
+            lcm_datagrams: 0,
+            lcm_commands: 0,
+            lcm_bad: 0,
+            lcm_truncated: 0,
+            publish_errors: 0,
+            candump: None,
+        },
+        tx: (0..nb)
+            .map(|_| Vec::with_capacity(can_linux::BATCH))
+            .collect(),
+        js: hil::JointStatus {
+            num_joints: n as i32,
+            q_motor: vec![0.0; n],
+            qd_motor: vec![0.0; n],
+            tau_measured: vec![0.0; n],
+            tau_commanded: vec![0.0; n],
+            drive_state: vec![0; n],
+            fault_code: vec![0; n],
+            ..Default::default()
+        },
+        bs: hil::BridgeStatus::default(),
+        cmd: hil::JointCommand {
+            tau_motor: Vec::with_capacity(MAX_JOINTS),
+            ..Default::default()
+        },
+        op: hil::OperatorCommand {
+            source: String::with_capacity(64),
+            ..Default::default()
+        },
+        overruns: 0,
     };
     let t0 = clock::now_ns();
-    bridge.start(clock::now());
-    flush(&mut bridge, &mut buses, clock::now());
+    let start = Instant::from_micros(t0 / 1000);
+    bridge.start(start);
+    c.flush(&mut bridge, &mut buses, &mut io, start);
     let mut deadline = t0 + period_ns;
     let mut stopping: Option<u32> = None;
     let mut armed_once = false;
     let mut last_session = 0i64;
+    // Instant of the last SYNC sent (its status ends the serving phase of the cycle).
+    let mut sync_at = Instant::ZERO;
+    let mut status_done = false;
+    let mut t = t0;
     loop {
-        // Serve the sockets until just before the deadline (every bus once after the cycle).
-        let mut ready = u64::MAX;
-        loop {
-            let now = clock::now();
-            service(&mut bridge, &mut buses, ready, now);
-            if let Some(s) = bridge.poll_joint_status() {
-                let m = StatusMsg::from(s);
-                stats.statuses += 1;
-                if s.fresh.iter().all(|&f| f) {
-                    stats.fresh += 1;
-                    stats.rtt.add(s.at.micros_since(s.sync_at));
-                }
-                if io.status_tx.try_send(m).is_ok() {
-                    wake(io.shared.wake);
-                }
-            }
-            if let Some(r) = bridge.poll_bridge_status(now) {
-                copy_report(r, &mut io.spare);
-                stats.reports += 1;
-                for (sum, b) in stats.load_sum.iter_mut().zip(&io.spare.buses) {
-                    *sum += b.measured_load;
-                }
-                if let Ok(mut g) = io.shared.report.try_lock() {
-                    copy_report(&io.spare, &mut g.1);
-                    g.0 = true;
-                }
-            }
-            while let Some(e) = bridge.poll_event() {
-                let _ = io.event_tx.try_send(e);
-            }
-            let t = now.as_micros() * 1000;
-            if t + margin_ns >= deadline {
+        // Serve the CAN sockets until this cycle's joint status is out, or until just before
+        // the deadline (boot, SDO configuration, a drive that does not answer).
+        let mut wakes = 0;
+        while !status_done && t + margin_ns < deadline && wakes < 32 {
+            let ready = can_poll
+                .wait((deadline - margin_ns - t) / 1000)
+                .unwrap_or(0);
+            if ready == 0 {
                 break;
             }
-            ready = poller
-                .wait((deadline - margin_ns - t) / 1000)
-                .unwrap_or(u64::MAX);
+            wakes += 1;
+            t = clock::now_ns();
+            let now = Instant::from_micros(t / 1000);
+            c.service(&mut bridge, &mut buses, &mut io, ready, now);
+            c.flush(&mut bridge, &mut buses, &mut io, now);
+            status_done = c.publish(&mut bridge, &mut io, now, sync_at);
         }
         clock::sleep_until_ns(deadline);
-        // TPDOs that came in during the last margin still belong to the cycle that ends now.
-        service(&mut bridge, &mut buses, u64::MAX, clock::now());
-        if let Some(s) = bridge.poll_joint_status() {
-            stats.statuses += 1;
-            if s.fresh.iter().all(|&f| f) {
-                stats.fresh += 1;
-                stats.rtt.add(s.at.micros_since(s.sync_at));
-            }
-            if io.status_tx.try_send(StatusMsg::from(s)).is_ok() {
-                wake(io.shared.wake);
-            }
-        }
-        let t = clock::now_ns();
+        t = clock::now_ns();
+        let now = Instant::from_micros(t / 1000);
         let late = t.saturating_sub(deadline);
-        stats.jitter.add(late / 1000);
+        c.stats.jitter.add(late / 1000);
         if late >= period_ns {
             // Skip the lost slots instead of bursting SYNCs to catch up.
             let lost = late / period_ns;
-            stats.missed += lost;
-            io.shared.overruns.fetch_add(lost, Ordering::Relaxed);
+            c.stats.missed += lost;
+            c.overruns += lost;
             deadline += lost * period_ns;
         }
         deadline += period_ns;
-        let now = Instant::from_micros(t / 1000);
+        // What came in while asleep: late TPDOs of the cycle that ends now, heartbeats,
+        // commands. One ppoll says which sockets to read.
+        let ready = all_poll.wait(0).unwrap_or(u64::MAX);
+        c.service(&mut bridge, &mut buses, &mut io, ready & can_mask, now);
+        c.publish(&mut bridge, &mut io, now, sync_at);
         let elapsed_us = (t - t0) / 1000;
         if stopping.is_none()
             && (STOP.load(Ordering::SeqCst) || opts.duration_us.is_some_and(|d| elapsed_us >= d))
@@ -643,61 +954,90 @@ fn cycle_thread(
         match stopping {
             Some(0) => break,
             Some(ref mut k) => *k -= 1,
-            None => {
-                while let Ok(op) = io.op_rx.try_recv() {
-                    if let Err(e) = bridge.handle_operator(now, op) {
-                        warn!(?op, "operator command refused: {e}");
-                    }
+            None => {}
+        }
+        if ready & udp_bit != 0 {
+            c.receive_lcm(&mut bridge, &mut io, now, stopping.is_none());
+        }
+        if stopping.is_none() && opts.auto_arm && !armed_once && bridge.all_operational() {
+            match bridge.handle_operator(now, Operator::Arm) {
+                Ok(s) => {
+                    armed_once = true;
+                    let _ = io.log.try_send(Log::AutoArmed(s));
                 }
-                if opts.auto_arm && !armed_once && bridge.all_operational() {
-                    match bridge.handle_operator(now, Operator::Arm) {
-                        Ok(s) => {
-                            armed_once = true;
-                            info!(session = s, "auto-armed");
-                        }
-                        Err(e) => warn!("auto-arm refused: {e}"),
-                    }
-                }
-                while let Ok(c) = io.cmd_rx.try_recv() {
-                    let n = c.n.min(MAX_JOINTS);
-                    // Longer than any configuration: an empty slice is refused as wrong length.
-                    let tau: &[f64] = if c.n > MAX_JOINTS { &[] } else { &c.tau[..n] };
-                    let _ = bridge.handle_command(
-                        now,
-                        &Command {
-                            seq: c.seq,
-                            session_id: c.session_id,
-                            mode: c.mode,
-                            tau_motor: tau,
-                        },
-                    );
+                Err(e) => {
+                    let _ = io.log.try_send(Log::OperatorRefused(Operator::Arm, e));
                 }
             }
         }
         if bridge.session_id() != last_session {
             last_session = bridge.session_id();
-            info!(session = last_session, "session");
+            let _ = io.log.try_send(Log::Session(last_session));
         }
         bridge.cycle(now);
-        stats.cycles += 1;
-        flush(&mut bridge, &mut buses, now);
+        sync_at = now;
+        c.stats.cycles += 1;
+        c.flush(&mut bridge, &mut buses, &mut io, now);
+        // A status the cycle closed with missing TPDOs (fresh = false) goes out now.
+        c.publish(&mut bridge, &mut io, now, sync_at);
+        status_done = false;
     }
     // Let the last RPDOs out and report where the drives ended.
-    service(&mut bridge, &mut buses, u64::MAX, clock::now());
+    let now = clock::now();
+    c.service(&mut bridge, &mut buses, &mut io, can_mask, now);
     while let Some(e) = bridge.poll_event() {
-        let _ = io.event_tx.try_send(e);
+        let _ = io.log.try_send(Log::Core(e));
     }
     let states: Vec<_> = (0..bridge.num_joints())
         .map(|j| bridge.drive_state(j))
         .collect();
     info!(?states, "drive states at exit");
-    let reports = stats.reports.max(1) as f64;
-    stats.loads = io
-        .spare
-        .buses
-        .iter()
-        .zip(&stats.load_sum)
-        .map(|(b, sum)| (b.name.clone(), b.worst_case_load, sum / reports))
-        .collect();
-    Ok(stats)
+    let reports = c.stats.reports.max(1) as f64;
+    for (l, sum) in c.stats.loads.iter_mut().zip(&c.stats.load_sum) {
+        l.2 = sum / reports;
+    }
+    if let Some(d) = io.dump.take() {
+        c.stats.candump = Some(d.finish()?);
+    }
+    Ok(c.stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn candump_chunks_rotate_and_every_line_reaches_the_file() {
+        let dir = std::env::temp_dir().join(format!("hil-bridge-candump-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("can.log");
+        let mut d = CanDump::create(&path, vec!["vcan0".into(), "vcan1".into()]).unwrap();
+        let f = Frame::new(0x181, &[1, 2, 3, 4, 5, 6, 7, 8]).unwrap();
+        // ~3 chunks' worth of lines, written faster than... any writer: some rotation happens.
+        let n = 3 * CHUNK / 45;
+        for k in 0..n {
+            d.record(k as u64, k % 2, &f);
+            if k % 1000 == 0 {
+                // Give the writer thread a chance, as the 1 ms cycle does.
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        let (lines, lost, bytes) = d.finish().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(lines + lost, n as u64);
+        assert_eq!(text.lines().count() as u64, lines);
+        assert_eq!(text.len() as u64, bytes);
+        assert!(lines > 0);
+        assert!(text.starts_with("(0000000000.000000) vcan0 181#0102030405060708\n"));
+        assert!(text.contains(") vcan1 181#"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn candump_create_names_the_file() {
+        let e = CanDump::create(Path::new("/nonexistent-dir/x.log"), vec![])
+            .err()
+            .expect("cannot create");
+        assert!(format!("{e:#}").contains("/nonexistent-dir/x.log"), "{e:#}");
+    }
 }

@@ -36,6 +36,8 @@ const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 struct Run {
     sections: BTreeMap<String, (String, i32)>,
     trace: String,
+    /// The bridge's own `--candump` log of the `main` program.
+    candump: String,
     stderr: String,
 }
 
@@ -112,14 +114,19 @@ fn boot_and_run() -> Run {
     let cfg = q(cfg_path.to_str().unwrap());
     let probe = q(PROBE);
     let trace = q(w.join("trace.txt").to_str().unwrap());
-    let one = |name: &str, vd_extra: &str, side: &str, probe_args: &str, bridge_s: f64| {
+    let candump = q(w.join("can.log").to_str().unwrap());
+    let one = |name: &str,
+               vd_extra: &str,
+               side: &str,
+               probe_args: &str,
+               bridge_s: f64,
+               hb_extra: &str| {
         format!(
             "echo '== {name}'
             head -1 /proc/stat
             {vd} {scen} --rt-priority 60 --ifaces vcan0,vcan1 --exit-after-sync-silence-ms 300 --sync-loss-cycles 20 {vd_extra} > /dev/null 2>&1 &
             vdp=$!
-            sleep 0.3
-            {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} > bridge.out 2> bridge.err &
+            (sleep 0.3; exec {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} {hb_extra} > bridge.out 2> bridge.err) &
             hbp=$!
             {side}
             {probe} --rt-priority 50 {probe_args}
@@ -145,21 +152,24 @@ fn boot_and_run() -> Run {
             &format!("--trace {trace}"),
             "",
             &format!("{consts} --hold-s {hold} --then watchdog"),
-            hold + 3.0
+            hold + 3.0,
+            &format!("--candump {candump}"),
         ),
         one(
             "fault",
             "--inject ms:3000:2:fault=0x2310",
             "",
             "--joints 2 --hold-s 1.0 --then trip",
-            6.0
+            6.0,
+            "",
         ),
         one(
             "busdown",
             "",
             "(sleep 3; ip link set vcan1 down) &",
             "--joints 2 --hold-s 1.0 --then trip",
-            6.0
+            6.0,
+            "",
         ),
         wd = q(w.to_str().unwrap()),
     );
@@ -176,6 +186,7 @@ fn boot_and_run() -> Run {
             return Run {
                 sections: BTreeMap::new(),
                 trace: String::new(),
+                candump: String::new(),
                 stderr: format!("harness error: {e}"),
             };
         }
@@ -205,6 +216,7 @@ fn boot_and_run() -> Run {
     Run {
         sections,
         trace: std::fs::read_to_string(w.join("trace.txt")).unwrap_or_default(),
+        candump: std::fs::read_to_string(w.join("can.log")).unwrap_or_default(),
         stderr: out.stderr_str(),
     }
 }
@@ -341,15 +353,24 @@ fn ten_second_run_keeps_fresh_feedback_in_999_of_1000_cycles() {
 fn stale_commands_give_zero_torque_then_quick_stop_within_two_cycles() {
     let b = section("main");
     let wd = line(b, "watchdog ");
-    let last = num(wd, "last_cmd_status_utime");
-    let zero = num(wd, "zero_utime");
-    let qs = num(wd, "quickstop_utime");
-    assert!(last > 0.0 && zero > 0.0 && qs > 0.0, "{wd}");
-    // Older than 20 ms -> zero torque, within 2 cycles; older than 40 ms -> quick stop, and
-    // the drives report it within 2 more cycles.
-    assert!(zero - last > 20_000.0, "{wd}");
-    assert!(zero - last <= 20_000.0 + 2000.0 + 1000.0, "{wd}");
-    assert!(qs - last <= 40_000.0 + 2000.0 + 1000.0, "{wd}");
+    // Counted in the bridge's cycles (status seq, one per SYNC): `wd_seq` is the first cycle
+    // in which the last command is older than 20 ms, `wd_qs_seq` older than 40 ms (found by
+    // the statuses' time, so skipped slots do not shift them). Zero torque within 2 cycles of
+    // the first, the drives out of Operation Enabled within 2 cycles of the second.
+    let first = num(wd, "first_seq");
+    let expiry = num(wd, "wd_seq");
+    let expiry_qs = num(wd, "wd_qs_seq");
+    let zero = num(wd, "zero_seq");
+    let qs = num(wd, "quickstop_seq");
+    assert!(
+        first > 0.0 && expiry > first && zero > 0.0 && qs > 0.0,
+        "{wd}"
+    );
+    // Not before the watchdog expired (a status's time is within a cycle of its SYNC).
+    assert!(zero >= expiry - 1.0, "{wd}");
+    assert!(zero <= expiry + 2.0, "{wd}");
+    assert!(qs <= expiry_qs + 2.0, "{wd}");
+    assert!(qs > zero, "{wd}");
 }
 
 #[test]
@@ -375,4 +396,95 @@ fn bus_down_on_one_bus_quick_stops_the_other_within_two_cycles() {
     assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
     assert!(num(t, "qs_first_bus_seq") - trip <= 2.0, "{t}");
     assert!(b.contains("SAFETY"), "{b}");
+}
+
+#[test]
+fn bridge_candump_records_every_frame_and_decodes_with_the_dbc() {
+    let b = section("main");
+    let log = &run().candump;
+    // The bridge's own count: every line reached the file, none was dropped.
+    let c = line(b, "candump ");
+    assert_eq!(num(c, "lost"), 0.0, "{c}");
+    assert_eq!(log.lines().count() as f64, num(c, "lines"), "{c}");
+    // Per cycle: SYNC + RPDO out and a TPDO in, on each of the two buses.
+    let cycles = num(line(b, "cycles "), "cycles");
+    assert!(
+        log.lines().count() as f64 >= 0.95 * 6.0 * cycles,
+        "{} lines for {cycles} cycles",
+        log.lines().count()
+    );
+    let dbc_path = format!("{WORKSPACE}/canopen/dbc/cia402_cst.dbc");
+    let dbc = std::fs::read_to_string(&dbc_path).expect("reading the DBC");
+    let mut msgs = BTreeMap::new();
+    for l in dbc.lines().filter_map(|l| l.strip_prefix("BO_ ")) {
+        let mut it = l.split_whitespace();
+        let id: u32 = it.next().and_then(|v| v.parse().ok()).expect("BO_ id");
+        let dlc: usize = it.nth(1).and_then(|v| v.parse().ok()).expect("BO_ dlc");
+        msgs.insert(id, dlc);
+    }
+    let mut last_t = 0.0f64;
+    for l in log.lines() {
+        // `(sec.usec) vcan0 181#0123...`
+        let mut it = l.split_whitespace();
+        let t: f64 = it
+            .next()
+            .and_then(|t| t.strip_prefix('(')?.strip_suffix(')')?.parse().ok())
+            .unwrap_or_else(|| panic!("{l}: no (sec.usec)"));
+        assert!(t >= last_t - 0.002, "{l}: time runs back from {last_t}");
+        last_t = last_t.max(t);
+        let iface = it.next().expect("interface");
+        assert!(iface == "vcan0" || iface == "vcan1", "{l}");
+        let (id, data) = it
+            .next()
+            .and_then(|f| f.split_once('#'))
+            .unwrap_or_else(|| panic!("{l}: not id#data"));
+        let id = u32::from_str_radix(id, 16).expect("hex id");
+        let dlc = msgs
+            .get(&id)
+            .unwrap_or_else(|| panic!("{l}: id 0x{id:03X} is not in the DBC"));
+        assert_eq!(data.len() / 2, *dlc, "{l}: DBC length {dlc}");
+    }
+    // With cantools (scripts/setup.sh installs it where pip is allowed): named signals.
+    let ok = Command::new("python3")
+        .args(["-c", "import cantools"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        eprintln!("cantools not installed: checked ids and lengths only");
+        return;
+    }
+    let mut child = Command::new("python3")
+        .args(["-m", "cantools", "decode", "--single-line", &dbc_path])
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3 -m cantools");
+    // Fed from a thread: cantools writes as it reads, a large log would deadlock the pipes.
+    let mut stdin = child.stdin.take().expect("stdin");
+    let input = log.to_owned();
+    let feeder = std::thread::spawn(move || {
+        use std::io::Write;
+        stdin.write_all(input.as_bytes())
+    });
+    let out = child.wait_with_output().expect("cantools output");
+    feeder.join().expect("feeder").expect("feeding cantools");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "cantools failed");
+    assert!(
+        !text.contains("Unknown frame"),
+        "cantools found unknown frames"
+    );
+    for want in [
+        "TPDO1_Drive1(Statusword",
+        "TPDO1_Drive2(Statusword",
+        "RPDO1_Drive2(Controlword",
+        "NMT(Command: ResetNode",
+        "Heartbeat_Drive1(NmtState: Operational)",
+    ] {
+        assert!(text.contains(want), "cantools output has no {want:?}");
+    }
+    assert!(
+        text.lines().count() >= log.lines().count(),
+        "cantools skipped lines"
+    );
 }

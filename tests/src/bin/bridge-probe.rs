@@ -37,6 +37,11 @@ struct Args {
     then: String,
     #[arg(long, default_value_t = 1)]
     rt_priority: i32,
+    /// The bridge's watchdog times (timeouts.watchdog_us / watchdog_quick_stop_us), ms.
+    #[arg(long, default_value_t = 20)]
+    watchdog_ms: i64,
+    #[arg(long, default_value_t = 40)]
+    watchdog_qs_ms: i64,
 }
 
 fn pct(v: &mut [u64], p: f64) -> u64 {
@@ -270,18 +275,36 @@ fn main() {
     }
     let find =
         |f: &dyn Fn(&JointStatus) -> bool| log.iter().find(|s| f(s)).map(|s| (s.seq, s.utime));
-    let in_stop = |d: i8| d == JointStatus::QUICK_STOP || d == JointStatus::FAULT;
+    // Stopped: out of Operation Enabled, so the drive applies no torque. A drive standing
+    // still passes Quick Stop Active within the SYNC that brings the quick-stop controlword
+    // (the stop ramp ends at standstill) and reports Switch On Disabled right away.
+    let in_stop = |d: i8| {
+        d == JointStatus::QUICK_STOP || d == JointStatus::FAULT || d == JointStatus::DISABLED
+    };
     if a.then == "watchdog" {
-        let last = log
-            .iter()
-            .rfind(|s| s.command_seq == last_cmd)
-            .map(|s| s.utime);
+        // Cycles are counted by the bridge's own status seq (one per SYNC): `first` is the
+        // first cycle that ran the last command (its age there is 0). The watchdog runs on
+        // the bridge's clock, so the cycle where it expires is found by time (a status's utime
+        // is its last TPDO, within a cycle of its SYNC): `wd` is the first status 20 ms
+        // (`--watchdog-ms`) after `first`, `wd_qs` the first 40 ms after.
+        let first = find(&|s| s.command_seq == last_cmd);
+        let f_utime = first.map_or(i64::MAX / 2, |f| f.1);
+        let wd = find(&|s| s.utime >= f_utime + a.watchdog_ms * 1000);
+        let wd_qs = find(&|s| s.utime >= f_utime + a.watchdog_qs_ms * 1000);
         let zero =
             find(&|s| s.command_seq == last_cmd && s.tau_commanded.iter().all(|&x| x == 0.0));
-        let qs = find(&|s| s.drive_state.iter().all(|&d| in_stop(d)));
+        let qs = find(&|s| {
+            s.seq > first.map_or(i64::MAX, |f| f.0) && s.drive_state.iter().all(|&d| in_stop(d))
+        });
+        let seq = |x: Option<(i64, i64)>| x.map_or(-1, |x| x.0);
         println!(
-            "watchdog last_cmd_status_utime={} zero_utime={} quickstop_utime={}",
-            last.unwrap_or(-1),
+            "watchdog first_seq={} wd_seq={} wd_qs_seq={} zero_seq={} quickstop_seq={} first_utime={} zero_utime={} quickstop_utime={}",
+            seq(first),
+            seq(wd),
+            seq(wd_qs),
+            seq(zero),
+            seq(qs),
+            first.map_or(-1, |f| f.1),
             zero.map_or(-1, |z| z.1),
             qs.map_or(-1, |q| q.1)
         );
