@@ -469,7 +469,6 @@ impl ControllerNode {
     }
 
     fn cycle(&mut self, lcm: &mut Lcm, now_mono_us: i64, lockstep: bool) -> anyhow::Result<()> {
-        let t0 = std::time::Instant::now();
         self.counters.cycles += 1;
         if let Some(prev) = self.last_cycle_start {
             let p = (now_mono_us - prev) as f64;
@@ -586,7 +585,14 @@ impl ControllerNode {
         if torque && self.counters.running % self.cfg.runtime.publish_decimation as u64 == 0 {
             self.publish_reference(lcm, &status)?;
         }
-        let us = t0.elapsed().as_secs_f64() * 1e6;
+        Ok(())
+    }
+
+    /// Closes the cycle that just ran: records its compute time `us` (from the wake-up clock
+    /// read that `main` passed in to after the last publish; main reads the clock, so a cycle
+    /// costs two clock reads, which are syscalls in the UML guest) and publishes the
+    /// controller status when the window is full.
+    pub fn finish_cycle(&mut self, lcm: &mut Lcm, us: f64) -> anyhow::Result<()> {
         self.compute.add(us);
         self.window_compute.add(us);
         let w = &mut self.window;
@@ -594,7 +600,8 @@ impl ControllerNode {
         w.compute_sum += us;
         w.compute_max = w.compute_max.max(us);
         if w.cycles >= self.cfg.runtime.status_cycles as i64 {
-            self.publish_status(lcm, &status, gate)?;
+            let status = self.latest.unwrap_or_default().0;
+            self.publish_status(lcm, &status, self.gate)?;
         }
         Ok(())
     }

@@ -186,11 +186,13 @@ fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
         }
         deadline += PERIOD_NS;
         sleep_until_ns(deadline);
-        match node.realtime_cycle(lcm, monotonic_ns() / 1000) {
+        let start = monotonic_ns();
+        match node.realtime_cycle(lcm, start / 1000) {
             // A signal may interrupt liblcm's wait: that is the stop request, not an error.
             Err(_) if stopping() => break,
             r => r?,
         }
+        node.finish_cycle(lcm, (monotonic_ns() - start) as f64 * 1e-3)?;
     }
     Ok(())
 }
@@ -198,11 +200,13 @@ fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
 fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyhow::Result<()> {
     let mut k = 0;
     while k < cycles && !stopping() {
-        let polled = match node.lockstep_poll(lcm, monotonic_ns() / 1000) {
+        let start = monotonic_ns();
+        let polled = match node.lockstep_poll(lcm, start / 1000) {
             Err(_) if stopping() => break,
             r => r?,
         };
         if polled {
+            node.finish_cycle(lcm, (monotonic_ns() - start) as f64 * 1e-3)?;
             k += 1;
             continue;
         }
@@ -325,7 +329,10 @@ mod tests {
                 ..st.clone()
             };
             lcm.publish(channels::HIL_JOINT_STATUS, &s).unwrap();
+            let t0 = std::time::Instant::now();
             node.realtime_cycle(&mut lcm, k * 1000).unwrap();
+            let us = t0.elapsed().as_secs_f64() * 1e6;
+            node.finish_cycle(&mut lcm, us).unwrap();
         }
         ControllerNode::pump(&mut lcm).unwrap();
         let seen = seen.lock().unwrap();
@@ -484,6 +491,7 @@ mod tests {
                     lcm.publish(channels::HIL_CAMERA, &cam).unwrap();
                 }
                 node.realtime_cycle(lcm, k * 1000).unwrap();
+                node.finish_cycle(lcm, 10.0).unwrap();
             }
         };
         run(&mut lcm, &mut node, 0, 500);
