@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
 use crate::filters::{DynamicSurfaceFilter, sat};
-use crate::vsdc::TargetEstimate;
+use crate::vsdc::{MeasurementOutcome, TargetEstimate};
 
 /// Configuration of the tailored Jacobian KVS.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -39,6 +39,9 @@ pub struct JacobianKvsConfig {
     pub phi: [f64; 3],
     /// Convergence gain of J4-J6 onto the wrist IK solution [1/s].
     pub k_wrist: f64,
+    /// Time constant over which the step of the wrist IK solution at a fused measurement is
+    /// fed forward instead of in one control step [s]; one vision period by default.
+    pub wrist_correction_tau: f64,
     /// Dynamic-surface filter time constant [s].
     pub filter_tau: f64,
     /// Motor velocity limit per joint applied to the raw command [rad/s]; empty = model limits.
@@ -55,6 +58,7 @@ impl Default for JacobianKvsConfig {
             k_kvs: [2.0; 3],
             phi: [0.2; 3],
             k_wrist: 5.0,
+            wrist_correction_tau: 0.033,
             filter_tau: 0.01,
             v_max: Vec::new(),
             tool_frame: "tool0".into(),
@@ -82,6 +86,10 @@ impl JacobianKvsConfig {
             pos("kvs.jacobian.phi", p)?;
         }
         pos("kvs.jacobian.k_wrist", self.k_wrist)?;
+        pos(
+            "kvs.jacobian.wrist_correction_tau",
+            self.wrist_correction_tau,
+        )?;
         pos("kvs.jacobian.filter_tau", self.filter_tau)?;
         pos("kvs.jacobian.min_det", self.min_det)?;
         if !self.v_max.is_empty() && self.v_max.len() != 6 {
@@ -131,6 +139,10 @@ pub struct JacobianKvs {
     gear123: f64,
     /// Wrist IK solution of the previous step, for the velocity feedforward.
     wr_prev: Option<[f64; 3]>,
+    /// Last J4-J6 feedforward [motor rad/s], held over steps that fuse a measurement.
+    wr_ff: [f64; 3],
+    /// Part of the fused orientation corrections not yet fed forward [motor rad].
+    wr_pending: [f64; 3],
     filters: [DynamicSurfaceFilter; 6],
     started: bool,
 }
@@ -156,6 +168,8 @@ impl JacobianKvs {
             v_max,
             gear123,
             wr_prev: None,
+            wr_ff: [0.0; 3],
+            wr_pending: [0.0; 3],
             filters,
             started: false,
         })
@@ -177,6 +191,8 @@ impl JacobianKvs {
         }
         self.started = true;
         self.wr_prev = None;
+        self.wr_ff = [0.0; 3];
+        self.wr_pending = [0.0; 3];
     }
 
     /// Raw joint-velocity command of eq 9 plus the wrist tracking, before filtering.
@@ -217,10 +233,28 @@ impl JacobianKvs {
             .arm
             .wrist_ik(q, &rot, Coordinates::Motor)
             .map_err(|_| KvsHold::Singular)?;
+        // A fused measurement steps the orientation estimate by its correction (camera noise
+        // and the alpha-beta filter's lag, several mrad). Differencing that step would give a
+        // one-step velocity spike of correction / dt and, through the filter, a wrist
+        // acceleration of tens of thousands of motor rad/s^2 (6-14x what the wrist motors can
+        // deliver). Instead the feedforward of the previous step is held and the step is fed
+        // in as a pending correction that decays with time constant `wrist_correction_tau`.
+        let fused = tgt.outcome == MeasurementOutcome::Fused;
         let mut cmd = [0.0; 6];
         for j in 0..3 {
             // Feedforward: rate of the IK solution (target rotation and J1-J3 motion).
-            let ff = self.wr_prev.map_or(0.0, |p| (wr[j] - p[j]) / dt);
+            let ff = match self.wr_prev {
+                Some(p) if fused => {
+                    self.wr_pending[j] += wr[j] - p[j] - self.wr_ff[j] * dt;
+                    self.wr_ff[j]
+                }
+                Some(p) => (wr[j] - p[j]) / dt,
+                None => 0.0,
+            };
+            self.wr_ff[j] = ff;
+            let release = self.wr_pending[j] * (1.0 - (-dt / self.cfg.wrist_correction_tau).exp());
+            self.wr_pending[j] -= release;
+            let ff = ff + release / dt;
             cmd[j] = qd123[j];
             cmd[3 + j] = ff + self.cfg.k_wrist * (wr[j] - self.filters[3 + j].q_d);
         }
@@ -245,6 +279,8 @@ impl JacobianKvs {
             Ok(c) => (c, KvsHold::None),
             Err(h) => {
                 self.wr_prev = None;
+                self.wr_ff = [0.0; 3];
+                self.wr_pending = [0.0; 3];
                 ([0.0; 6], h)
             }
         };
@@ -361,6 +397,57 @@ mod tests {
         );
         assert!(a_eq > 45.0, "equal gains approach at an angle: {a_eq}");
         assert!(a_sh < 15.0, "reduced x gain approaches along x: {a_sh}");
+    }
+
+    #[test]
+    fn fused_orientation_step_is_fed_forward_without_an_acceleration_spike() {
+        let model = m16();
+        let mut kvs = JacobianKvs::new(&model, JacobianKvsConfig::default()).unwrap();
+        let q = home(&model);
+        let r0 = UnitQuaternion::from_euler_angles(0.0, std::f64::consts::FRAC_PI_2 + 0.1, 0.0);
+        let mut tgt = TargetEstimate {
+            initialised: true,
+            position: kvs.arm().wrist_point(&q, Coordinates::Motor).unwrap(),
+            orientation: r0,
+            blind: false,
+            stop_approaching: false,
+            ..TargetEstimate::default()
+        };
+        let mut out = KvsReference::default();
+        let mut q_ref = q;
+        for _ in 0..3000 {
+            kvs.step(0.001, &q_ref, &[0.0; 6], &tgt, &mut out);
+            assert_eq!(out.hold, KvsHold::None);
+            q_ref[3..].copy_from_slice(&out.q_d[3..]);
+        }
+        // A fused measurement corrects the orientation by 5 mrad (0.3 motor rad at gear 60).
+        tgt.orientation = UnitQuaternion::from_euler_angles(0.005, 0.0, 0.0) * r0;
+        let mut worst = 0.0f64;
+        for k in 0..600 {
+            tgt.outcome = if k == 0 {
+                MeasurementOutcome::Fused
+            } else {
+                MeasurementOutcome::None
+            };
+            kvs.step(0.001, &q_ref, &[0.0; 6], &tgt, &mut out);
+            q_ref[3..].copy_from_slice(&out.q_d[3..]);
+            worst = out.qdd_d[3..].iter().fold(worst, |w, a| w.max(a.abs()));
+        }
+        // Differenced in one step it would be 0.3 / (1 ms * 10 ms) = 30000 motor rad/s^2, 10x
+        // what J4's 2 Nm gives its 3.4e-4 kg m^2; spread over 33 ms it is ~900.
+        assert!(worst < 2000.0, "wrist acceleration {worst} motor rad/s^2");
+        let wr = kvs
+            .arm()
+            .wrist_ik(
+                &q_ref,
+                &tgt.orientation.to_rotation_matrix().into_inner(),
+                Coordinates::Motor,
+            )
+            .unwrap();
+        let err = (0..3)
+            .map(|j| (wr[j] - q_ref[3 + j]).abs())
+            .fold(0.0, f64::max);
+        assert!(err < 0.01, "wrist still {err} motor rad off after 0.6 s");
     }
 
     #[test]

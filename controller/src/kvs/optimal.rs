@@ -52,8 +52,12 @@ pub struct OptimalKvsConfig {
     pub mu: f64,
     /// v_max per joint [rad/s].
     pub v_max: [f64; 3],
-    /// tau_max per joint [Nm].
+    /// tau_max per joint [Nm]: the motor torque limits.
     pub tau_max: [f64; 3],
+    /// Share of tau_max kept out of the QP's torque rows (0 <= share < 1): the plan's eq 12
+    /// estimate stays within (1 - share) tau_max, leaving the rest for what eq 12 does not see
+    /// (the eq 13 feedback, the RDC robust term, friction, the frozen and simplified M, C, G).
+    pub tau_reserve: f64,
     /// Eq 13 state feedback: qdd_d += kp (q_db - q) + kd (qd_db - qd) [1/s^2, 1/s].
     pub feedback_kp: [f64; 3],
     pub feedback_kd: [f64; 3],
@@ -81,6 +85,7 @@ impl Default for OptimalKvsConfig {
             mu: 0.001,
             v_max: [30.0; 3],
             tau_max: [4.0, 4.0, 2.0],
+            tau_reserve: 0.0,
             feedback_kp: [400.0; 3],
             feedback_kd: [40.0; 3],
             max_plan_delay_steps: 10,
@@ -130,6 +135,12 @@ impl OptimalKvsConfig {
         }
         for v in self.tau_max {
             pos("kvs.optimal.tau_max", v)?;
+        }
+        if !(self.tau_reserve.is_finite() && (0.0..1.0).contains(&self.tau_reserve)) {
+            return Err(ConfigError::new(
+                "kvs.optimal.tau_reserve",
+                format!("must be in [0, 1), got {}", self.tau_reserve),
+            ));
         }
         for v in self.feedback_kp {
             nonneg("kvs.optimal.feedback_kp", v)?;
@@ -384,13 +395,15 @@ impl OptimalKvsQp {
         let vel0 = 3 * n;
         let tau0 = 9 * n;
         let first = (pr.c - pr.m / t) * pr.qd0;
+        let keep = 1.0 - self.cfg.tau_reserve;
         for j in 0..n {
             for a in 0..3 {
                 self.b[vel0 + 6 * j + a] = self.cfg.v_max[a];
                 self.b[vel0 + 6 * j + 3 + a] = self.cfg.v_max[a];
                 let extra = if j == 0 { first[a] } else { 0.0 };
-                self.b[tau0 + 6 * j + a] = self.cfg.tau_max[a] - pr.g[a] - extra;
-                self.b[tau0 + 6 * j + 3 + a] = self.cfg.tau_max[a] + pr.g[a] + extra;
+                let tau = keep * self.cfg.tau_max[a];
+                self.b[tau0 + 6 * j + a] = tau - pr.g[a] - extra;
+                self.b[tau0 + 6 * j + 3 + a] = tau + pr.g[a] + extra;
             }
         }
         let mut k = 0;
@@ -556,6 +569,8 @@ pub struct KvsReference3 {
     pub source: ReferenceSource,
     /// Latest plan's solve time [s] (diagnostics).
     pub last_solve_time: f64,
+    /// Interior-point iterations of the latest plan's solve (diagnostics).
+    pub last_iterations: u32,
 }
 
 enum Backend {
@@ -643,6 +658,17 @@ impl OptimalKvs {
         self.counters
     }
 
+    /// Interior-point iterations of the newest plan received (0 before the first); also in
+    /// every [`KvsReference3`] as `last_iterations`.
+    pub fn last_iterations(&self) -> u32 {
+        self.last.last_iterations
+    }
+
+    /// Wall time of the newest plan's update + solve [s] (diagnostics only).
+    pub fn last_solve_time(&self) -> f64 {
+        self.last.last_solve_time
+    }
+
     /// True when the worker has a finished plan waiting to be collected by the next step
     /// (always false inline). Lets tests and lockstep runs wait outside the 1 kHz step.
     pub fn plan_ready(&self) -> bool {
@@ -669,6 +695,7 @@ impl OptimalKvs {
             qdd_d: Vector3::zeros(),
             source: ReferenceSource::Hold,
             last_solve_time: self.last.last_solve_time,
+            last_iterations: self.last.last_iterations,
         };
         self.plan_start = None;
         self.pending = None;
@@ -685,6 +712,7 @@ impl OptimalKvs {
         }
         self.pending = None;
         self.last.last_solve_time = plan.solve_time;
+        self.last.last_iterations = plan.iterations;
         match plan.status {
             PlanStatus::Solved => {}
             PlanStatus::Infeasible => {
@@ -769,7 +797,17 @@ impl OptimalKvs {
                 x_q = self.last.q_d + 0.5 * (self.last.qd_d + x_qd) * self.cfg.dt;
             }
         }
-        // 3. Eq 13: batch feedforward plus state feedback on the measured joint state.
+        // 3. A new vision period: request the next plan from this step's reference state. Solved
+        // inline, it starts now, so this step already applies its first acceleration (the old
+        // plan has run out by one step when the frame interval is N + 1 steps).
+        if let Some(h) = inp.horizon {
+            self.request_plan(now_step, &h, x_q, x_qd);
+            if self.plan_start == Some(now_step) {
+                u = self.plan.qdd[0];
+                source = ReferenceSource::Plan;
+            }
+        }
+        // 4. Eq 13: batch feedforward plus state feedback on the measured joint state.
         let mut qdd = u;
         if matches!(
             source,
@@ -785,11 +823,8 @@ impl OptimalKvs {
         out.qdd_d = qdd;
         out.source = source;
         out.last_solve_time = self.last.last_solve_time;
+        out.last_iterations = self.last.last_iterations;
         self.last = *out;
-        // 4. A new vision period: request the next plan from this step's reference state.
-        if let Some(h) = inp.horizon {
-            self.request_plan(now_step, &h, x_q, x_qd);
-        }
     }
 
     fn request_plan(

@@ -127,6 +127,69 @@ fn torque_and_velocity_limits_hold_when_the_target_is_far() {
 }
 
 #[test]
+fn torque_reserve_keeps_the_plan_inside_the_tightened_bound() {
+    // Same far target as above, a quarter of each limit kept back for the feedback terms.
+    let cfg = OptimalKvsConfig {
+        v_max: [3.0, 3.0, 3.0],
+        tau_reserve: 0.25,
+        ..OptimalKvsConfig::default()
+    };
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+    let pr = problem(&cfg, Vector3::new(2.0, -1.5, 1.0), Vector3::zeros());
+    let mut plan = QpPlan::default();
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Solved);
+    assert!(plan.iterations > 0 && plan.iterations <= cfg.solver_max_iter);
+    let mut max_ratio = 0.0f64;
+    let mut qd_prev = pr.qd0;
+    for j in 0..cfg.horizon {
+        let tau = pr.m * plan.qdd[j] + pr.c * qd_prev + pr.g;
+        for a in 0..3 {
+            max_ratio = max_ratio.max(tau[a].abs() / cfg.tau_max[a]);
+        }
+        qd_prev = plan.qd[j];
+    }
+    assert!(max_ratio <= 0.75 + 1e-5, "ratio {max_ratio}");
+    assert!(
+        max_ratio > 0.749,
+        "tightened limit not reached: {max_ratio}"
+    );
+    let bad = OptimalKvsConfig {
+        tau_reserve: 1.0,
+        ..OptimalKvsConfig::default()
+    };
+    assert_eq!(bad.validate().unwrap_err().field, "kvs.optimal.tau_reserve");
+}
+
+#[test]
+fn inline_plan_applies_its_first_acceleration_at_the_request_step() {
+    let mut kvs = OptimalKvs::new(OptimalKvsConfig::default(), false).unwrap();
+    let n = kvs.config().horizon;
+    let tq = vec![Vector3::new(0.1, -0.05, 0.02); n];
+    let tqd = vec![Vector3::zeros(); n];
+    let mut out = KvsReference3::default();
+    let horizon = Some(HorizonInput {
+        q_tgt: &tq,
+        qd_tgt: &tqd,
+        m: Matrix3::from_diagonal_element(0.01),
+        c: Matrix3::zeros(),
+        g: Vector3::zeros(),
+    });
+    let inp = OptimalKvsInputs {
+        q: Vector3::zeros(),
+        qd: Vector3::zeros(),
+        horizon,
+    };
+    kvs.step(0, &inp, &mut out);
+    assert_eq!(out.source, ReferenceSource::Plan);
+    // The reference state is still the start; the plan accelerates towards +0.1 at once.
+    assert_eq!(out.q_d, Vector3::zeros());
+    assert!(out.qdd_d.x > 1.0 && out.qdd_d.y < -1.0, "{:?}", out.qdd_d);
+    assert!(out.last_iterations > 0);
+    assert_eq!(kvs.last_iterations(), out.last_iterations);
+}
+
+#[test]
 fn impossible_start_velocity_is_reported_infeasible() {
     let cfg = OptimalKvsConfig {
         v_max: [1.0; 3],
