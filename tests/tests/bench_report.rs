@@ -3,8 +3,10 @@
 use std::path::Path;
 
 use hil_tests::bench::scenario::{BenchScenario, Bounds};
+use hil_tests::report::metrics::TorqueSource;
 use hil_tests::report::{self, MetricParams, RunLog};
 use lcm::log::LogWriter;
+use lcmtypes::Message;
 use lcmtypes::channels as ch;
 use lcmtypes::hil::{
     BridgeStatus, BusStatus, ControllerStatus, JointCommand, KvsReference, OperatorCommand,
@@ -33,7 +35,36 @@ fn pose_error(t_us: i64, k: i64) -> [f64; 6] {
     }
 }
 
+/// The target estimate becomes valid at 0.6 s (after arming): before, the controller has no
+/// target and publishes a zero pose error, which the tracking metrics must skip.
+const ESTIMATE_VALID_US: i64 = 600_000;
+
+/// `hil.kvs_reference` as recorded before `tau_demand` was added: the current encoding with
+/// the old fingerprint and without the `tau_demand` bytes.
+fn legacy_kvs_reference(r: &KvsReference) -> Vec<u8> {
+    let new = r.encode_to_vec().unwrap();
+    let n = r.num_joints as usize;
+    let mut old = 0x328e_9dc8_9630_589a_u64.to_be_bytes().to_vec();
+    old.extend_from_slice(&new[8..28 + 24 * n]);
+    old.extend_from_slice(&new[28 + 32 * n..]);
+    old
+}
+
+/// RDC demand of joint 2 (limit 2 Nm) at step `k`: 5 % over on 9 steps, 10 % over on one.
+fn tau_demand(k: i64) -> f64 {
+    match k {
+        2000 => 2.2,
+        2001..=2009 => 2.1,
+        _ => 1.0,
+    }
+}
+
 fn write_synthetic(path: &Path) {
+    write_synthetic_as(path, false)
+}
+
+/// The synthetic run; `legacy`: its references in the layout before `tau_demand`.
+fn write_synthetic_as(path: &Path, legacy: bool) {
     let mut w = LogWriter::create(path).unwrap();
     for k in 0..(END_US / 1000) {
         let t = k * 1000;
@@ -48,19 +79,14 @@ fn write_synthetic(path: &Path) {
         }
         // Three commands never arrive (seq 100..=102): 3 dropped, one 4 ms period.
         if !(100..=102).contains(&k) {
-            // Joint 2 (limit 2 Nm) 5 % over on 9 commands and 10 % over on one.
-            let tau1 = match k {
-                2000 => 2.2,
-                2001..=2009 => 2.1,
-                _ => 1.0,
-            };
+            // The command is clamped to the limits, as the controller does.
             let cmd = JointCommand {
                 utime: t,
                 seq: k,
                 session_id: 1,
                 mode: JointCommand::TORQUE,
                 num_joints: 2,
-                tau_motor: vec![-1.0, tau1],
+                tau_motor: vec![-1.0, tau_demand(k).min(2.0)],
             };
             w.write_message(T0 + t, ch::HIL_JOINT_COMMAND, &cmd)
                 .unwrap();
@@ -72,10 +98,19 @@ fn write_synthetic(path: &Path) {
             q_d: vec![0.0; 2],
             qd_d: vec![0.0; 2],
             qdd_d: vec![0.0; 2],
-            tau_demand: vec![0.0; 2],
-            pose_error: pose_error(t, k),
+            tau_demand: vec![-1.0, tau_demand(k)],
+            pose_error: if t < ESTIMATE_VALID_US {
+                [0.0; 6]
+            } else {
+                pose_error(t, k)
+            },
         };
-        w.write_message(T0 + t, ch::HIL_KVS_REFERENCE, &r).unwrap();
+        if legacy {
+            w.write_event(T0 + t, ch::HIL_KVS_REFERENCE, &legacy_kvs_reference(&r))
+                .unwrap();
+        } else {
+            w.write_message(T0 + t, ch::HIL_KVS_REFERENCE, &r).unwrap();
+        }
         let truth = TargetTruth {
             utime: t,
             seq: k,
@@ -88,7 +123,7 @@ fn write_synthetic(path: &Path) {
         let est = TargetEstimate {
             utime: t,
             seq: k,
-            valid: true,
+            valid: t >= ESTIMATE_VALID_US,
             position: [1.001, 0.0, 1.0],
             orientation: [1.0, 0.0, 0.0, 0.0],
             ..Default::default()
@@ -161,7 +196,8 @@ fn synthetic_log_gives_the_constructed_metrics() {
     assert!(close(m.duration_s, 4.0, 1e-9), "{}", m.duration_s);
     let t = m.tracking.as_ref().unwrap();
     assert!(close(t.start_s, 0.5, 1e-9));
-    assert!(close(t.initial_position_error_m, 0.2, 1e-12));
+    // The first valid estimate is at 0.6 s: 0.2 - 0.18 * 0.1 m (not the zero published before).
+    assert!(close(t.initial_position_error_m, 0.182, 1e-12), "{t:?}");
     // The last sample >= 10 mm is at 1.499 s; 1.5 s - 0.5 s (arming) = 1.0 s.
     assert!(close(t.convergence_time_s.unwrap(), 1.0, 1e-9), "{t:?}");
     assert!(
@@ -177,13 +213,20 @@ fn synthetic_log_gives_the_constructed_metrics() {
     );
     assert!(close(t.vsdc_residual_rms_m.unwrap(), 0.001, 1e-9));
 
+    // From the demand before the clamp (the commands never exceed 2 Nm), while armed: the
+    // 3500 references from 0.5 s on.
     let tq = m.torque.as_ref().unwrap();
+    assert_eq!(tq.source, TorqueSource::KvsDemand);
     assert!(close(tq.worst_excess_percent, 10.0, 1e-9), "{tq:?}");
     assert_eq!(tq.worst_joint, Some(1));
     assert!(close(tq.worst_time_s.unwrap(), 2.0, 1e-9));
     assert_eq!(tq.commands_over_limit, 10);
-    assert_eq!(tq.commands, 4000 - 3);
+    assert_eq!(tq.commands, 3500);
     assert!(close(tq.peak_ratio[0], 0.25, 1e-12) && close(tq.peak_ratio[1], 1.1, 1e-12));
+    assert_eq!(tq.worst_excess_percent_per_joint[0], 0.0);
+    assert!(close(tq.worst_excess_percent_per_joint[1], 10.0, 1e-9));
+    assert_eq!(tq.over_fraction_per_joint[0], 0.0);
+    assert!(close(tq.over_fraction_per_joint[1], 10.0 / 3500.0, 1e-15));
 
     let c = m.controller.as_ref().unwrap();
     assert_eq!(
@@ -244,6 +287,9 @@ fn synthetic_log_gives_the_constructed_metrics() {
         "{md}"
     );
     assert!(md.contains("| HIL_JOINT_COMMAND | 3997 |"), "{md}");
+    assert!(md.contains("`HIL_KVS_REFERENCE.tau_demand`"), "{md}");
+    // Per joint: limit, peak ratio, worst excess, steps over [%] (10 of 3500).
+    assert!(md.contains("| 2 | 2 | 1.100 | 10 | 0.286 |"), "{md}");
     // HIL_KEEP_RUNS=1 keeps the report to look at, as the harness does with its run dirs.
     if std::env::var_os("HIL_KEEP_RUNS").is_some() {
         eprintln!("report kept in {}", dir.keep().display());
@@ -336,6 +382,11 @@ fn bounds_flag_exactly_the_violated_metrics() {
     let v = fail.check(&m);
     assert_eq!(v.len(), 6, "{v:#?}");
     assert!(v[0].starts_with("convergence time 1.000 s"), "{v:#?}");
+    assert!(
+        v.iter()
+            .any(|l| l == "worst torque excess 10.00 % (joint 2) > 5 %"),
+        "{v:#?}"
+    );
 }
 
 #[test]
@@ -384,4 +435,28 @@ fn empty_and_garbage_logs_still_give_a_report() {
     assert_eq!(r.metrics.undecodable_messages, ch::ALL.len() as u64);
     assert!(r.metrics.tracking.is_none(), "{:?}", r.metrics.tracking);
     assert!(dir.path().join("g/error_norm.png").is_file());
+}
+
+#[test]
+fn a_log_without_tau_demand_falls_back_to_the_clamped_command_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("old.lcm");
+    write_synthetic_as(&p, true);
+    let r = report::write_report(&p, dir.path(), &params()).unwrap();
+    let m = &r.metrics;
+    let refs = &m.channels[ch::HIL_KVS_REFERENCE];
+    assert_eq!((refs.legacy, refs.undecodable), (4000, 0), "{refs:?}");
+    // Tracking reads the old layout exactly as the new one.
+    let t = m.tracking.as_ref().unwrap();
+    assert!(close(t.convergence_time_s.unwrap(), 1.0, 1e-9), "{t:?}");
+    assert!(close(t.initial_position_error_m, 0.182, 1e-12), "{t:?}");
+    // The clamped command never exceeds the limit: the excess is invisible, and the summary
+    // says which torque it used.
+    let tq = m.torque.as_ref().unwrap();
+    assert_eq!(tq.source, TorqueSource::JointCommand);
+    assert_eq!((tq.worst_excess_percent, tq.commands_over_limit), (0.0, 0));
+    assert_eq!(tq.commands, 4000 - 3);
+    assert!(close(tq.peak_ratio[1], 1.0, 1e-12));
+    assert!(r.markdown.contains("FALLBACK"), "{}", r.markdown);
+    assert!(r.markdown.contains("older layout"), "{}", r.markdown);
 }

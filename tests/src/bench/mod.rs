@@ -25,6 +25,8 @@ pub const DEFAULT_SCENARIO: &str = "m16ib_constrained";
 /// File names inside a run directory.
 pub const PLAN_JSON: &str = "plan.json";
 pub const RUN_LOG: &str = "run.lcm";
+/// The CAN traffic of a hil run, `candump -L` format, written by hil-bridge.
+pub const CANDUMP_LOG: &str = "candump.log";
 
 /// The repository's `scenarios/` directory (where scenario names are looked up).
 pub fn scenarios_dir() -> PathBuf {
@@ -213,12 +215,6 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
             (
                 vec![
                     ProcSpec {
-                        name: "candump".into(),
-                        program: "candump".into(),
-                        args: vec!["-L".into(), "any".into()],
-                        after_joint_status: false,
-                    },
-                    ProcSpec {
                         name: "virtual-drives".into(),
                         program: bin("virtual-drives")?,
                         // The UML guest's 1 kHz timing has multi-millisecond tails; the
@@ -235,7 +231,14 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                     ProcSpec {
                         name: "hil-bridge".into(),
                         program: bin("hil-bridge")?,
-                        args: vec![s(&bridge_cfg)],
+                        // The bridge records the bus itself: a candump process would cost a
+                        // syscall per frame in the UML guest. It sees every frame (it is the
+                        // only master; the drives only answer it).
+                        args: vec![
+                            s(&bridge_cfg),
+                            "--candump".into(),
+                            s(&run_dir.join(CANDUMP_LOG)),
+                        ],
                         after_joint_status: false,
                     },
                     controller,
@@ -324,12 +327,36 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
                 "bench: hil topology on the {} vcan backend",
                 env.backend_name()
             );
-            let out = env.run(
-                &crate::Cmd::new(&me)
-                    .arg("supervise")
-                    .arg(&plan_path)
-                    .current_dir(&plan.run_dir),
-            )?;
+            // No host signal reaches the supervisor in the guest: on Ctrl-C, tell it through
+            // the run directory (see supervise::STOP_FILE). It then disarms (zero torque),
+            // stops the processes and ends, and the guest powers off.
+            let done = std::sync::atomic::AtomicBool::new(false);
+            let stop_file = plan.run_dir.join(supervise::STOP_FILE);
+            let _ = std::fs::remove_file(&stop_file);
+            let out = std::thread::scope(|s| {
+                s.spawn(|| {
+                    while !done.load(std::sync::atomic::Ordering::SeqCst) {
+                        if supervise::stop_requested() {
+                            if let Err(e) = std::fs::write(&stop_file, b"SIGINT\n") {
+                                eprintln!(
+                                    "bench: cannot stop the guest run: {}: {e}",
+                                    stop_file.display()
+                                );
+                            }
+                            break;
+                        }
+                        std::thread::sleep(Duration::from_millis(50));
+                    }
+                });
+                let out = env.run(
+                    &crate::Cmd::new(&me)
+                        .arg("supervise")
+                        .arg(&plan_path)
+                        .current_dir(&plan.run_dir),
+                );
+                done.store(true, std::sync::atomic::Ordering::SeqCst);
+                out
+            })?;
             print!("{}", out.stdout_str());
             eprint!("{}", out.stderr_str());
         }

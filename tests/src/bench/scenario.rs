@@ -61,7 +61,7 @@ pub struct Bounds {
     pub max_convergence_time_s: Option<f64>,
     pub max_steady_rms_position_m: Option<f64>,
     pub max_steady_rms_orientation_rad: Option<f64>,
-    /// Upper bound on the worst commanded torque excess [%] (constrained KVS, Fig 12).
+    /// Upper bound on the worst torque excess [%] of the RDC demand (constrained KVS, Fig 12).
     pub max_torque_excess_percent: Option<f64>,
     /// Lower bound on the peak |tau| / limit of any joint (the saturating case, Fig 8: >= 1).
     pub min_peak_torque_ratio: Option<f64>,
@@ -288,10 +288,11 @@ impl Bounds {
         if let Some(b) = self.max_torque_excess_percent {
             match tq {
                 Some(t) if t.worst_excess_percent > b => v.push(format!(
-                    "worst torque excess {:.2} % > {b} %",
-                    t.worst_excess_percent
+                    "worst torque excess {:.2} % (joint {}) > {b} %",
+                    t.worst_excess_percent,
+                    t.worst_joint.map_or(0, |j| j + 1)
                 )),
-                None => v.push("no torque metrics (joint commands or limits missing)".into()),
+                None => v.push("no torque metrics (torque samples or limits missing)".into()),
                 _ => {}
             }
         }

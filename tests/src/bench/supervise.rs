@@ -97,6 +97,45 @@ pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
 
+/// A file in the run directory whose appearance stops the run as SIGINT does. The outer bench
+/// creates it on Ctrl-C in the hil topology, where the supervisor runs in the UML guest and no
+/// host signal reaches it (the guest sees the run directory through hostfs).
+pub const STOP_FILE: &str = "stop";
+
+/// Stop requests: the signal flag, and [`STOP_FILE`] looked at every 100 ms of the caller's
+/// clock (in the guest each look is a hostfs round trip; the clock is already read per loop).
+struct StopCheck {
+    file: PathBuf,
+    last_look_s: Option<f64>,
+    seen: bool,
+}
+
+impl StopCheck {
+    fn new(run_dir: &Path) -> Self {
+        Self {
+            file: run_dir.join(STOP_FILE),
+            last_look_s: None,
+            seen: false,
+        }
+    }
+
+    /// `now_s`: seconds on whatever clock the caller reads anyway; a clock that restarts (a
+    /// new phase of the run) only makes the next look come early.
+    fn stop(&mut self, now_s: f64) -> bool {
+        if stop_requested() || self.seen {
+            return true;
+        }
+        if self
+            .last_look_s
+            .is_none_or(|t| now_s < t || now_s >= t + 0.1)
+        {
+            self.last_look_s = Some(now_s);
+            self.seen = self.file.exists();
+        }
+        self.seen
+    }
+}
+
 /// What the LCM handler records and the progress line shows.
 struct Recorder {
     log: LogWriter<std::io::BufWriter<File>>,
@@ -353,6 +392,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         }
     };
 
+    let mut stop = StopCheck::new(&plan.run_dir);
     for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
         procs.push(spawn(spec, &plan.run_dir)?);
     }
@@ -360,7 +400,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     let t_start = Instant::now();
     while lock().joint_status == 0 {
         check_children(procs, outcome)?;
-        if stop_requested() {
+        if stop.stop(t_start.elapsed().as_secs_f64()) {
             outcome.interrupted = true;
             return Ok(());
         }
@@ -378,7 +418,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     }
     while plan.arm_when == ArmWhen::DrivesReady && !drives_ready(&lock().drives) {
         check_children(procs, outcome)?;
-        if stop_requested() {
+        if stop.stop(t_start.elapsed().as_secs_f64()) {
             outcome.interrupted = true;
             return Ok(());
         }
@@ -427,7 +467,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             if elapsed >= plan.duration_s {
                 return Ok(());
             }
-            if stop_requested() {
+            if stop.stop(elapsed) {
                 outcome.interrupted = true;
                 return Ok(());
             }

@@ -32,6 +32,9 @@ pub struct ChannelCounts {
     pub out_of_order: u64,
     /// Mean rate over the channel's first to last event [Hz].
     pub rate_hz: f64,
+    /// Events decoded from an older layout of the channel's type (see [`upgrade_legacy`]).
+    #[serde(default)]
+    pub legacy: u64,
 }
 
 /// What counting a channel needs to remember between events.
@@ -58,6 +61,43 @@ fn note(c: &mut ChannelCounts, s: &mut SeqState, t: f64, seq: Option<i64>) {
         }
         s.last_seq = Some(seq);
     }
+}
+
+/// Fingerprint of `hil.kvs_reference` before `tau_demand[num_joints]` was added after `qdd_d`.
+const KVS_REFERENCE_V1: u64 = 0x328e9dc8_9630589a;
+/// Fingerprint of `hil.controller_status` before `compute_time_p50_us` and `_p99_us` were added
+/// after `compute_time_max_us`.
+const CONTROLLER_STATUS_V1: u64 = 0xff341065_7da0a702;
+
+/// Re-encodes a payload of an older layout of `M` (logs recorded before a field was added) in
+/// the current layout, the added fields filled in: an empty `tau_demand` is impossible on the
+/// wire (it is sized by `num_joints`), so it is NaN, which the torque metric reads as "absent";
+/// the added controller-status percentiles are NaN too. `None` when `data` is not such a payload.
+pub fn upgrade_legacy<M: Message>(data: &[u8]) -> Option<Vec<u8>> {
+    let hash = u64::from_be_bytes(data.get(..8)?.try_into().ok()?);
+    // Byte offset where the added fields go, and how many bytes they take.
+    let (at, len) = match (M::NAME, hash) {
+        ("hil.kvs_reference", KVS_REFERENCE_V1) => {
+            // hash, utime, seq, num_joints, then q_d, qd_d, qdd_d [num_joints].
+            let n = i32::from_be_bytes(data.get(24..28)?.try_into().ok()?);
+            let n = usize::try_from(n).ok().filter(|n| *n <= 4096)?;
+            (28 + 3 * 8 * n, 8 * n)
+        }
+        // hash, utime, seq, mode (i8), session_id, 3 x i64, 5 x f64.
+        ("hil.controller_status", CONTROLLER_STATUS_V1) => (8 + 8 + 8 + 1 + 8 + 24 + 40, 16),
+        _ => return None,
+    };
+    if data.len() < at {
+        return None;
+    }
+    let mut v = Vec::with_capacity(data.len() + len);
+    v.extend_from_slice(&M::FINGERPRINT.to_be_bytes());
+    v.extend_from_slice(&data[8..at]);
+    for _ in 0..len / 8 {
+        v.extend_from_slice(&f64::NAN.to_be_bytes());
+    }
+    v.extend_from_slice(&data[at..]);
+    Some(v)
 }
 
 /// Every message of a run, decoded, each with its receive time [s from the first event].
@@ -129,9 +169,14 @@ impl RunLog {
             data: &[u8],
             seq: fn(&M) -> i64,
         ) {
-            match M::decode(data) {
-                Ok(m) => {
+            let legacy = || upgrade_legacy::<M>(data).and_then(|d| M::decode(&d).ok());
+            match M::decode(data)
+                .map(|m| (m, false))
+                .or_else(|e| legacy().map(|m| (m, true)).ok_or(e))
+            {
+                Ok((m, old)) => {
                     note(counts, state, t, Some(seq(&m)));
+                    counts.legacy += u64::from(old);
                     out.push((t, m));
                 }
                 Err(_) => {

@@ -5,15 +5,19 @@
 //!   target minus wrist point. This is what KVS drives to zero.
 //! - VSDC residual: `HIL_TARGET_ESTIMATE.position` minus `HIL_TARGET_TRUTH.position` at the
 //!   truth sample nearest in `utime` (simulation only; both stamp the same clock there).
-//! - Torque: `HIL_JOINT_COMMAND.tau_motor` (what the controller asked for, before any drive clamp)
-//!   and `HIL_JOINT_STATUS.tau_measured`, against the scenario's motor torque limits.
+//!   Only samples whose `HIL_TARGET_ESTIMATE` (same `seq`) is valid count: before the first
+//!   camera frame the controller has no target and publishes a zero error.
+//! - Torque excess: the RDC demand before the clamp to the motor limits,
+//!   `HIL_KVS_REFERENCE.tau_demand`, while armed. Logs from before that field have only the
+//!   clamped `HIL_JOINT_COMMAND.tau_motor`, which cannot exceed the limits; the summary says
+//!   when that fallback was used. `HIL_JOINT_STATUS.tau_measured` is reported beside it.
 //! - Controller cycles: the period between consecutive `HIL_JOINT_COMMAND.utime` (one command
 //!   per cycle), overruns and QP figures from the last and all `HIL_CONTROLLER_STATUS`.
 //! - Bus load and bridge overruns: `HIL_BRIDGE_STATUS` (hil topology only).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
-use lcmtypes::hil::{ControllerStatus, JointCommand};
+use lcmtypes::hil::{ControllerStatus, JointCommand, KvsReference, OperatorCommand};
 use serde::{Deserialize, Serialize};
 
 use super::log::{ChannelCounts, RunLog};
@@ -61,19 +65,50 @@ pub struct TrackingMetrics {
     pub vsdc_residual_rms_m: Option<f64>,
 }
 
+/// Which torque the excess over the limits is computed from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TorqueSource {
+    /// `HIL_KVS_REFERENCE.tau_demand`: the RDC torque before the clamp.
+    KvsDemand,
+    /// `HIL_JOINT_COMMAND.tau_motor`: the clamped command (logs without `tau_demand`), which
+    /// never exceeds limits the controller clamps to.
+    JointCommand,
+}
+
+impl TorqueSource {
+    /// What the summary says about the source.
+    pub fn describe(self) -> &'static str {
+        match self {
+            TorqueSource::KvsDemand => {
+                "`HIL_KVS_REFERENCE.tau_demand` (RDC demand before the clamp, while armed)"
+            }
+            TorqueSource::JointCommand => {
+                "`HIL_JOINT_COMMAND.tau_motor` (FALLBACK: this log has no `tau_demand`, so the \
+                 clamped command is used and an excess clamped away does not show)"
+            }
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TorqueMetrics {
+    pub source: TorqueSource,
     pub limits_nm: Vec<f64>,
-    /// Worst (|tau| - limit) / limit over all commands and joints, 0 when never over [%].
+    /// Worst (|tau| - limit) / limit over all steps and joints, 0 when never over [%].
     pub worst_excess_percent: f64,
     /// Joint (0-based) and time [s] of the worst excess.
     pub worst_joint: Option<usize>,
     pub worst_time_s: Option<f64>,
-    /// Commands where any joint was over its limit, and all commands.
+    /// Steps (samples of the source) where any joint was over its limit, and all steps.
     pub commands_over_limit: u64,
     pub commands: u64,
-    /// Peak |tau_motor| / limit per joint.
+    /// Peak |tau| / limit per joint.
     pub peak_ratio: Vec<f64>,
+    /// Worst excess per joint [%].
+    pub worst_excess_percent_per_joint: Vec<f64>,
+    /// Fraction of the steps where the joint was over its limit, per joint [0, 1].
+    pub over_fraction_per_joint: Vec<f64>,
     /// Worst excess of the measured torque (`HIL_JOINT_STATUS.tau_measured`) [%].
     pub measured_worst_excess_percent: Option<f64>,
 }
@@ -156,11 +191,27 @@ fn rms(v: impl Iterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| (s / n as f64).sqrt())
 }
 
-/// Position error norm and rotation-vector norm per reference sample, (t, |e_p|, |e_r|).
-pub fn tracking_error(log: &RunLog) -> Vec<(f64, f64, f64)> {
+/// The references published with a valid target estimate (same `seq`), all of them when the
+/// log has no estimates, and with a finite pose error.
+pub fn tracked_references(log: &RunLog) -> Vec<&(f64, KvsReference)> {
+    let valid: BTreeSet<i64> = log
+        .estimate
+        .iter()
+        .filter(|(_, e)| e.valid)
+        .map(|(_, e)| e.seq)
+        .collect();
+    let no_estimates = log.estimate.is_empty();
     log.reference
         .iter()
+        .filter(|(_, r)| no_estimates || valid.contains(&r.seq))
         .filter(|(_, r)| r.pose_error.iter().all(|x| x.is_finite()))
+        .collect()
+}
+
+/// Position error norm and rotation-vector norm per tracked reference, (t, |e_p|, |e_r|).
+pub fn tracking_error(log: &RunLog) -> Vec<(f64, f64, f64)> {
+    tracked_references(log)
+        .into_iter()
         .map(|(t, r)| (*t, norm3(&r.pose_error[..3]), norm3(&r.pose_error[3..])))
         .collect()
 }
@@ -187,9 +238,8 @@ fn tracking(log: &RunLog, p: &MetricParams) -> Option<TrackingMetrics> {
     let steady_rms_position_m = rms(steady.iter().map(|e| e.1));
     let steady_rms_orientation_rad = rms(steady.iter().map(|e| e.2));
     let steady_max_position_m = steady.iter().map(|e| e.1).reduce(f64::max);
-    let approach_angle_deg = log
-        .reference
-        .iter()
+    let approach_angle_deg = tracked_references(log)
+        .into_iter()
         .filter(|(t, _)| *t >= start_s)
         .find(|(_, r)| norm3(&r.pose_error[..3]) < p.approach_radius_m)
         .and_then(|(_, r)| {
@@ -252,32 +302,67 @@ fn excess(tau: f64, limit: f64) -> f64 {
     }
 }
 
+/// The torque samples the excess is computed from, (t, tau per joint), and their source.
+pub fn torque_samples(log: &RunLog) -> (TorqueSource, Vec<(f64, &[f64])>) {
+    let armed = log.armed_at();
+    let disarmed = log
+        .operator
+        .iter()
+        .find(|(t, m)| m.command == OperatorCommand::DISARM && armed.is_some_and(|a| *t >= a))
+        .map(|(t, _)| *t);
+    let in_armed = |t: f64| armed.is_none_or(|a| t >= a) && disarmed.is_none_or(|d| t <= d);
+    let demand: Vec<(f64, &[f64])> = log
+        .reference
+        .iter()
+        .filter(|(t, r)| {
+            in_armed(*t) && !r.tau_demand.is_empty() && r.tau_demand.iter().all(|x| x.is_finite())
+        })
+        .map(|(t, r)| (*t, r.tau_demand.as_slice()))
+        .collect();
+    if !demand.is_empty() {
+        return (TorqueSource::KvsDemand, demand);
+    }
+    let cmd = log
+        .commands
+        .iter()
+        .filter(|(_, c)| c.mode == JointCommand::TORQUE)
+        .map(|(t, c)| (*t, c.tau_motor.as_slice()))
+        .collect();
+    (TorqueSource::JointCommand, cmd)
+}
+
 fn torque(log: &RunLog, p: &MetricParams) -> Option<TorqueMetrics> {
-    if p.torque_limits.is_empty() || log.commands.is_empty() {
+    let (source, samples) = torque_samples(log);
+    if p.torque_limits.is_empty() || samples.is_empty() {
         return None;
     }
     let lim = &p.torque_limits;
+    let n = lim.len();
     let mut m = TorqueMetrics {
+        source,
         limits_nm: lim.clone(),
         worst_excess_percent: 0.0,
         worst_joint: None,
         worst_time_s: None,
         commands_over_limit: 0,
         commands: 0,
-        peak_ratio: vec![0.0; lim.len()],
+        peak_ratio: vec![0.0; n],
+        worst_excess_percent_per_joint: vec![0.0; n],
+        over_fraction_per_joint: vec![0.0; n],
         measured_worst_excess_percent: None,
     };
-    for (t, c) in log
-        .commands
-        .iter()
-        .filter(|(_, c)| c.mode == JointCommand::TORQUE)
-    {
+    let mut over_steps = vec![0u64; n];
+    for (t, tau) in &samples {
         m.commands += 1;
         let mut over = false;
-        for (j, (&tau, &l)) in c.tau_motor.iter().zip(lim).enumerate() {
+        for (j, (&tau, &l)) in tau.iter().zip(lim).enumerate() {
             m.peak_ratio[j] = m.peak_ratio[j].max(tau.abs() / l);
             let x = excess(tau, l);
-            over |= x > 0.0;
+            if x > 0.0 {
+                over = true;
+                over_steps[j] += 1;
+            }
+            m.worst_excess_percent_per_joint[j] = m.worst_excess_percent_per_joint[j].max(x);
             if x > m.worst_excess_percent {
                 m.worst_excess_percent = x;
                 m.worst_joint = Some(j);
@@ -285,6 +370,9 @@ fn torque(log: &RunLog, p: &MetricParams) -> Option<TorqueMetrics> {
             }
         }
         m.commands_over_limit += u64::from(over);
+    }
+    for (f, k) in m.over_fraction_per_joint.iter_mut().zip(&over_steps) {
+        *f = *k as f64 / m.commands as f64;
     }
     if !log.status.is_empty() {
         let worst = log

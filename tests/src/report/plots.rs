@@ -7,7 +7,10 @@ use plotters::prelude::*;
 
 use super::ReportError;
 use super::log::RunLog;
-use super::metrics::{MetricParams, command_periods_us, tracking_error};
+use super::metrics::{
+    MetricParams, TorqueSource, command_periods_us, torque_samples, tracked_references,
+    tracking_error,
+};
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 type Points = Vec<(f64, f64)>;
@@ -232,13 +235,21 @@ fn error_norm(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportE
     root.present().map_err(plot_err(file))
 }
 
-/// Commanded and measured motor torque per joint against its limits (Figs 8, 10, 12).
+/// RDC torque demand (before the clamp), commanded and measured motor torque per joint
+/// against its limits (Figs 8, 10, 12).
 fn torques(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportError> {
+    let (source, samples) = torque_samples(log);
+    let demand: Vec<(f64, &[f64])> = if source == TorqueSource::KvsDemand {
+        samples
+    } else {
+        Vec::new()
+    };
     let n = log
         .commands
         .iter()
         .map(|(_, c)| c.tau_motor.len())
         .chain(log.status.iter().map(|(_, s)| s.tau_measured.len()))
+        .chain(demand.iter().map(|(_, d)| d.len()))
         .max()
         .unwrap_or(0);
     let root = open(file, (1000, 220 * n.clamp(1, 12) as u32))?;
@@ -256,6 +267,10 @@ fn torques(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportErro
             .iter()
             .filter_map(|(t, s)| s.tau_measured.get(j).map(|x| (*t, *x)))
             .collect();
+        let dem: Points = demand
+            .iter()
+            .filter_map(|(t, d)| d.get(j).map(|x| (*t, *x)))
+            .collect();
         let lim: Vec<f64> = p.torque_limits.get(j).map_or(Vec::new(), |l| vec![*l, -*l]);
         chart(
             area,
@@ -264,6 +279,11 @@ fn torques(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportErro
             "t [s]",
             "[Nm]",
             vec![
+                Series {
+                    name: "RDC demand before clamp (HIL_KVS_REFERENCE)",
+                    color: COLORS[2],
+                    points: dem,
+                },
                 Series {
                     name: "commanded (HIL_JOINT_COMMAND)",
                     color: COLORS[0],
@@ -274,7 +294,10 @@ fn torques(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportErro
                     color: COLORS[1],
                     points: meas,
                 },
-            ],
+            ]
+            .into_iter()
+            .filter(|s| !s.points.is_empty())
+            .collect(),
             &lim,
         )?;
     }
@@ -284,14 +307,14 @@ fn torques(log: &RunLog, p: &MetricParams, file: &Path) -> Result<(), ReportErro
 /// The relative approach path, target minus wrist point (Fig 7).
 fn approach(log: &RunLog, file: &Path) -> Result<(), ReportError> {
     let root = open(file, (1000, 500))?;
-    if log.reference.is_empty() {
-        return no_data(&root, file, "KVS reference");
+    let refs = tracked_references(log);
+    if refs.is_empty() {
+        return no_data(&root, file, "KVS reference with a valid estimate");
     }
     let areas = root.split_evenly((1, 2));
     for (k, area) in areas.iter().enumerate() {
         let axis = k + 1;
-        let pts: Points = log
-            .reference
+        let pts: Points = refs
             .iter()
             .map(|(_, r)| (r.pose_error[0] * 1e3, r.pose_error[axis] * 1e3))
             .collect();

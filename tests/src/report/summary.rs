@@ -82,7 +82,7 @@ const ROWS: &[Row] = &[
         value: |m| m.torque.as_ref().map(|t| t.worst_excess_percent),
     },
     Row {
-        label: "commands over a torque limit",
+        label: "steps over a torque limit",
         unit: "%",
         value: |m| {
             m.torque
@@ -195,10 +195,13 @@ pub fn markdown(m: &Metrics) -> String {
     }
     let _ = writeln!(
         s,
-        "Tracking error is `HIL_KVS_REFERENCE.pose_error` (target minus wrist point); converged \
-         once it stays below {:.1} mm; torque excess is `HIL_JOINT_COMMAND.tau_motor` against the \
-         limits {:?} Nm.\n",
+        "Tracking error is `HIL_KVS_REFERENCE.pose_error` (target minus wrist point) while the \
+         target estimate is valid; converged once it stays below {:.1} mm. Torque excess: {} \
+         against the limits {:?} Nm.\n",
         m.params.convergence_threshold_m * 1e3,
+        m.torque
+            .as_ref()
+            .map_or("no torque samples or limits", |t| t.source.describe()),
         m.params.torque_limits
     );
     let _ = writeln!(s, "| metric | value |\n|---|---|");
@@ -219,24 +222,44 @@ pub fn markdown(m: &Metrics) -> String {
         );
     }
     if let Some(t) = &m.torque {
-        let peaks: Vec<String> = t.peak_ratio.iter().map(|r| format!("{r:.2}")).collect();
         let _ = writeln!(
             s,
-            "\nPeak |tau| / limit per joint: {}; worst excess on joint {} at {} s.",
-            peaks.join(", "),
+            "\n## Torque per joint\n\nWorst excess on joint {} at {} s; {} steps.\n\n\
+             | joint | limit [Nm] | peak abs(tau) / limit | worst excess [%] | steps over limit [%] |\n\
+             |---|---|---|---|---|",
             t.worst_joint.map_or("-".into(), |j| (j + 1).to_string()),
-            fmt(t.worst_time_s)
+            fmt(t.worst_time_s),
+            t.commands
         );
+        for (j, l) in t.limits_nm.iter().enumerate() {
+            let at = |v: &[f64]| v.get(j).copied();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {} |",
+                j + 1,
+                fmt(Some(*l)),
+                fmt(at(&t.peak_ratio)),
+                fmt(at(&t.worst_excess_percent_per_joint)),
+                fmt(at(&t.over_fraction_per_joint).map(|f| f * 100.0))
+            );
+        }
     }
     let _ = writeln!(
         s,
-        "\n## Channels\n\n| channel | events | rate [Hz] | dropped | out of order | undecodable |\n|---|---|---|---|---|---|"
+        "\n## Channels\n\n| channel | events | rate [Hz] | dropped | out of order | undecodable | older layout |\n|---|---|---|---|---|---|---|"
     );
     for (name, c) in &m.channels {
         let _ = writeln!(
             s,
-            "| {name} | {} | {:.1} | {} | {} | {} |",
-            c.events, c.rate_hz, c.dropped, c.out_of_order, c.undecodable
+            "| {name} | {} | {:.1} | {} | {} | {} | {} |",
+            c.events, c.rate_hz, c.dropped, c.out_of_order, c.undecodable, c.legacy
+        );
+    }
+    if m.channels.values().any(|c| c.legacy > 0) {
+        let _ = writeln!(
+            s,
+            "\n\"older layout\": messages recorded before a field was added to their type, \
+             decoded with the added fields absent (NaN)."
         );
     }
     if m.unknown_channel_events > 0 {
