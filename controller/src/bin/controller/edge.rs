@@ -14,6 +14,7 @@
 use anyhow::Context;
 use crossbeam_channel::{Receiver, Sender};
 use lcm::Lcm;
+use lcmtypes::Message;
 use lcmtypes::channels;
 use lcmtypes::hil::{
     CameraMeasurement as CameraMsg, ControllerStatus, JointCommand, JointStatus,
@@ -28,6 +29,7 @@ use controller::vsdc::CameraMeasurement;
 
 use crate::config::{BinConfig, GraspOrientation};
 use crate::planar::{PlanarController, PlanarMeasurement};
+use crate::rx::UdpmRx;
 
 /// Most joints of a supported robot (the 6-DOF arm); the planar arm uses the first two.
 const N: usize = 6;
@@ -92,6 +94,10 @@ pub struct NodeCounters {
     /// Camera frames the law cannot use (a PSD point for the 6-DOF law; a PSD point the
     /// planar law could not place).
     pub camera_dropped: u64,
+    /// Own-socket input only: status or camera payloads that did not decode, and datagrams
+    /// that were not whole LCM messages.
+    pub undecodable: u64,
+    pub not_lcm: u64,
 }
 
 /// Compute-time histogram, 1 us bins up to 5 ms (fixed size: no allocation).
@@ -153,8 +159,52 @@ struct Window {
     saturation: [i8; N],
 }
 
+/// Input through the own udpm socket: the decode targets and the inbox senders.
+struct Direct {
+    rx: UdpmRx,
+    status: JointStatus,
+    camera: CameraMsg,
+    tx: Sender<RawStatus>,
+    ctx: Sender<RawCamera>,
+    otx: Sender<()>,
+    undecodable: u64,
+}
+
+/// A joint status as the node keeps it (n joints of the model).
+fn raw_status(m: &JointStatus, n: usize) -> RawStatus {
+    let mut s = RawStatus {
+        utime: m.utime,
+        seq: m.seq,
+        session_id: m.session_id,
+        enabled: m.drive_state.iter().all(|&d| d == JointStatus::ENABLED),
+        well_formed: m.q_motor.len() == n && m.qd_motor.len() == n,
+        ..Default::default()
+    };
+    if s.well_formed {
+        s.q[..n].copy_from_slice(&m.q_motor);
+        s.qd[..n].copy_from_slice(&m.qd_motor);
+        s.well_formed = s.q.iter().chain(s.qd.iter()).all(|v| v.is_finite());
+    }
+    s
+}
+
+fn raw_camera(m: &CameraMsg) -> RawCamera {
+    RawCamera {
+        capture_utime: m.capture_utime,
+        valid: m.valid,
+        position: m.position,
+        orientation: m.orientation,
+        position_sigma: m.position_sigma,
+        stereo: m.kind == CameraMsg::STEREO_POSE,
+        psd: m.kind == CameraMsg::PSD_POINT,
+        image_point: m.image_point,
+    }
+}
+
 /// The controller process's LCM side.
 pub struct ControllerNode {
+    /// Own-socket input (udpm); `None`: liblcm subscriptions.
+    direct: Option<Box<Direct>>,
     cfg: BinConfig,
     model: Model,
     /// Joints of the model (6 or 2), the length of every joint array on the wire.
@@ -198,8 +248,11 @@ fn push<T>(tx: &Sender<T>, otx: &Sender<()>, m: T) {
 }
 
 impl ControllerNode {
-    /// Loads the model, subscribes; the `Controller` itself is built when a session starts.
-    pub fn new(lcm: &mut Lcm, cfg: BinConfig) -> anyhow::Result<Self> {
+    /// Loads the model and subscribes: through `udpm` (this process's own socket on the LCM
+    /// group, see [`crate::rx`]) when given, then `lcm` must never subscribe or be handled and
+    /// only publishes; otherwise through liblcm (memq:// in tests). The `Controller` itself is
+    /// built when a session starts.
+    pub fn new(lcm: &mut Lcm, cfg: BinConfig, udpm: Option<UdpmRx>) -> anyhow::Result<Self> {
         let model = Model::from_robot_dir(&cfg.robot_dir)
             .with_context(|| format!("runtime.robot_dir: loading {}", cfg.robot_dir.display()))?;
         let n = model.nv();
@@ -219,58 +272,44 @@ impl ControllerNode {
         let (tx, rx_status) = crossbeam_channel::bounded(INBOX);
         let (ctx, rx_camera) = crossbeam_channel::bounded(INBOX);
         let (otx, overflow) = crossbeam_channel::bounded(INBOX);
-        let otx2 = otx.clone();
-        lcm.subscribe_into(
-            channels::HIL_JOINT_STATUS,
-            JointStatus {
-                num_joints: n as i32,
-                q_motor: vec![0.0; n],
-                qd_motor: vec![0.0; n],
-                tau_measured: vec![0.0; n],
-                tau_commanded: vec![0.0; n],
-                drive_state: vec![0; n],
-                fault_code: vec![0; n],
-                ..Default::default()
-            },
-            move |_, m: &JointStatus| {
-                let mut s = RawStatus {
-                    utime: m.utime,
-                    seq: m.seq,
-                    session_id: m.session_id,
-                    enabled: m.drive_state.iter().all(|&d| d == JointStatus::ENABLED),
-                    well_formed: m.q_motor.len() == n && m.qd_motor.len() == n,
-                    ..Default::default()
-                };
-                if s.well_formed {
-                    s.q[..n].copy_from_slice(&m.q_motor);
-                    s.qd[..n].copy_from_slice(&m.qd_motor);
-                    s.well_formed = s.q.iter().chain(s.qd.iter()).all(|v| v.is_finite());
-                }
-                push(&tx, &otx, s);
-            },
-        )?;
-        lcm.subscribe_into(
-            channels::HIL_CAMERA,
-            CameraMsg::default(),
-            move |_, m: &CameraMsg| {
-                push(
-                    &ctx,
-                    &otx2,
-                    RawCamera {
-                        capture_utime: m.capture_utime,
-                        valid: m.valid,
-                        position: m.position,
-                        orientation: m.orientation,
-                        position_sigma: m.position_sigma,
-                        stereo: m.kind == CameraMsg::STEREO_POSE,
-                        psd: m.kind == CameraMsg::PSD_POINT,
-                        image_point: m.image_point,
-                    },
-                );
-            },
-        )?;
+        let status_template = JointStatus {
+            num_joints: n as i32,
+            q_motor: vec![0.0; n],
+            qd_motor: vec![0.0; n],
+            tau_measured: vec![0.0; n],
+            tau_commanded: vec![0.0; n],
+            drive_state: vec![0; n],
+            fault_code: vec![0; n],
+            ..Default::default()
+        };
+        let direct = match udpm {
+            Some(rx) => Some(Box::new(Direct {
+                rx,
+                status: status_template,
+                camera: CameraMsg::default(),
+                tx,
+                ctx,
+                otx,
+                undecodable: 0,
+            })),
+            None => {
+                let otx2 = otx.clone();
+                lcm.subscribe_into(
+                    channels::HIL_JOINT_STATUS,
+                    status_template,
+                    move |_, m: &JointStatus| push(&tx, &otx, raw_status(m, n)),
+                )?;
+                lcm.subscribe_into(
+                    channels::HIL_CAMERA,
+                    CameraMsg::default(),
+                    move |_, m: &CameraMsg| push(&ctx, &otx2, raw_camera(m)),
+                )?;
+                None
+            }
+        };
         let v = || vec![0.0; n];
         Ok(Self {
+            direct,
             fk: Data::new(&model),
             model,
             n,
@@ -322,6 +361,10 @@ impl ControllerNode {
     pub fn counters(&self) -> NodeCounters {
         let mut c = self.counters;
         c.inbox_overflow += self.overflow.try_iter().count() as u64;
+        if let Some(d) = &self.direct {
+            c.undecodable = d.undecodable;
+            c.not_lcm = d.rx.dropped;
+        }
         c
     }
 
@@ -361,10 +404,47 @@ impl ControllerNode {
         }
     }
 
-    /// Dispatches what liblcm has queued without waiting.
-    pub fn pump(lcm: &mut Lcm) -> lcm::Result<()> {
-        while lcm.handle_timeout(std::time::Duration::ZERO)? {}
+    /// Takes what has arrived without waiting: one `recvmmsg` on the own socket, or liblcm's
+    /// queue.
+    pub fn pump(&mut self, lcm: &mut Lcm) -> anyhow::Result<()> {
+        let n = self.n;
+        let Some(d) = self.direct.as_deref_mut() else {
+            while lcm.handle_timeout(std::time::Duration::ZERO)? {}
+            return Ok(());
+        };
+        let Direct {
+            rx,
+            status,
+            camera,
+            tx,
+            ctx,
+            otx,
+            undecodable,
+        } = d;
+        rx.recv_all(|channel, payload| match channel {
+            channels::HIL_JOINT_STATUS => match status.decode_into(payload) {
+                Ok(()) => push(tx, otx, raw_status(status, n)),
+                Err(_) => *undecodable += 1,
+            },
+            channels::HIL_CAMERA => match camera.decode_into(payload) {
+                Ok(()) => push(ctx, otx, raw_camera(camera)),
+                Err(_) => *undecodable += 1,
+            },
+            _ => {}
+        })?;
         Ok(())
+    }
+
+    /// Waits up to `timeout` for input (lockstep); true if something arrived.
+    pub fn wait_input(
+        &mut self,
+        lcm: &mut Lcm,
+        timeout: std::time::Duration,
+    ) -> anyhow::Result<bool> {
+        match self.direct.as_deref() {
+            Some(d) => Ok(d.rx.wait(timeout)?),
+            None => Ok(lcm.handle_timeout(timeout)?),
+        }
     }
 
     /// Moves queued statuses and camera frames into the node; returns whether a status
@@ -421,7 +501,7 @@ impl ControllerNode {
 
     /// Real-time cycle at monotonic time `now_mono_us`: take what arrived, command.
     pub fn realtime_cycle(&mut self, lcm: &mut Lcm, now_mono_us: i64) -> anyhow::Result<()> {
-        Self::pump(lcm)?;
+        self.pump(lcm)?;
         self.drain(now_mono_us);
         self.cycle(lcm, now_mono_us, false)
     }
@@ -430,7 +510,7 @@ impl ControllerNode {
     /// says its state again because our answer was lost) gets the same command again.
     /// Returns whether a command went out.
     pub fn lockstep_poll(&mut self, lcm: &mut Lcm, now_mono_us: i64) -> anyhow::Result<bool> {
-        Self::pump(lcm)?;
+        self.pump(lcm)?;
         let fresh = self.drain(now_mono_us);
         match self.latest {
             Some(_) if fresh => {
@@ -625,7 +705,12 @@ impl ControllerNode {
     }
 
     fn publish_reference(&mut self, lcm: &mut Lcm, s: &RawStatus) -> anyhow::Result<()> {
-        let tool = self.frame_rotation(&s.q, self.tool_frame);
+        // Tool orientation for the rotation error (6-DOF only: a PSD measures no orientation).
+        let tool = if self.n == N {
+            self.frame_rotation(&s.q, self.tool_frame)
+        } else {
+            None
+        };
         let r = &self.out.reference;
         let e = &self.out.estimate;
         let k = &mut self.reference;
@@ -637,13 +722,11 @@ impl ControllerNode {
         k.qdd_d.copy_from_slice(&r.qdd_d[..n]);
         k.tau_demand
             .copy_from_slice(&self.out.rdc.tau_unclamped[..n]);
-        // Target minus wrist point, then the rotation from the tool to the target estimate
-        // (none for the planar arm: a PSD measures no orientation).
+        // Target minus wrist point, then the rotation from the tool to the target estimate.
         let dp = -r.wrist_error;
-        let rv = match tool {
-            Some(t) if n == N => (e.orientation * t.inverse()).scaled_axis(),
-            _ => Vector3::zeros(),
-        };
+        let rv = tool.map_or(Vector3::zeros(), |t| {
+            (e.orientation * t.inverse()).scaled_axis()
+        });
         let k = &mut self.reference;
         k.pose_error = [dp.x, dp.y, dp.z, rv.x, rv.y, rv.z];
         lcm.publish(channels::HIL_KVS_REFERENCE, &self.reference)?;

@@ -18,6 +18,7 @@
 mod config;
 mod edge;
 mod planar;
+mod rx;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -138,10 +139,19 @@ fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     install_signal_handlers();
     let cfg = config::load(&args.config)?;
+    // udpm: input on our own socket (one recvmmsg per cycle, no liblcm receive thread); liblcm
+    // only publishes. Other providers (memq://): liblcm subscriptions.
+    let udpm = match rx::endpoint(&args.lcm_url) {
+        Some(ep) => {
+            let (group, port) = ep.map_err(|e| anyhow::anyhow!(e))?;
+            Some(rx::UdpmRx::open(group, port).with_context(|| args.lcm_url.clone())?)
+        }
+        None => None,
+    };
     let mut lcm = lcm::Lcm::open(&args.lcm_url)
         .map_err(|e| anyhow::anyhow!("opening {}: {e}", args.lcm_url))?;
-    let mut node =
-        ControllerNode::new(&mut lcm, cfg).with_context(|| format!("{}", args.config.display()))?;
+    let mut node = ControllerNode::new(&mut lcm, cfg, udpm)
+        .with_context(|| format!("{}", args.config.display()))?;
     let cycles = args
         .duration_s
         .map(|s| (s * 1e3).round().max(0.0) as u64)
@@ -211,7 +221,7 @@ fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
             continue;
         }
         // Nothing new for 100 ms: our last command may have been lost; say it again.
-        match lcm.handle_timeout(Duration::from_millis(100)) {
+        match node.wait_input(lcm, Duration::from_millis(100)) {
             Err(_) if stopping() => break,
             Ok(false) => node.resend(lcm)?,
             r => {
@@ -310,7 +320,7 @@ mod tests {
             move |_, m: lcmtypes::hil::ControllerStatus| s2.lock().unwrap().push(m),
         )
         .unwrap();
-        let mut node = ControllerNode::new(&mut lcm, cfg).unwrap();
+        let mut node = ControllerNode::new(&mut lcm, cfg, None).unwrap();
         let st = JointStatus {
             session_id: 1,
             num_joints: 6,
@@ -334,7 +344,7 @@ mod tests {
             let us = t0.elapsed().as_secs_f64() * 1e6;
             node.finish_cycle(&mut lcm, us).unwrap();
         }
-        ControllerNode::pump(&mut lcm).unwrap();
+        node.pump(&mut lcm).unwrap();
         let seen = seen.lock().unwrap();
         assert_eq!(seen.len(), 3, "one status per 100 cycles");
         for m in seen.iter() {
@@ -359,7 +369,7 @@ mod tests {
     fn psd_frames_are_dropped_by_the_6dof_law() {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
         let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap()).unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
         let st = JointStatus {
             session_id: 1,
             num_joints: 6,
@@ -401,7 +411,7 @@ mod tests {
         let path =
             PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/planar2dof_constrained.toml");
         let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap()).unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
         let six = JointStatus {
             session_id: 1,
             num_joints: 6,
@@ -428,6 +438,35 @@ mod tests {
         assert_eq!((c.malformed, c.running), (10, 0), "{c:?}");
     }
 
+    /// The udpm path (own socket, one recvmmsg per cycle, decode in place) allocates nothing
+    /// either. Runs in a fresh network namespace so multicast stays on its `lo`.
+    #[test]
+    fn realtime_cycle_over_udpm_does_not_allocate() {
+        const T: &str = "tests::realtime_cycle_over_udpm_does_not_allocate";
+        if std::env::var("CONTROLLER_UNIT_NETNS").is_ok_and(|v| v == T) {
+            return cycles_do_not_allocate_on(
+                "configs/m16ib_jacobian.toml",
+                Some("udpm://239.255.76.97:7697?ttl=0"),
+            );
+        }
+        let exe = std::env::current_exe().unwrap();
+        let script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"";
+        let out = std::process::Command::new("unshare")
+            .args(["-n", "--", "sh", "-c", script, "sh"])
+            .arg(&exe)
+            .args([T, "--exact", "--test-threads=1"])
+            .env("CONTROLLER_UNIT_NETNS", T)
+            .output()
+            .expect("spawn unshare (needs util-linux and root)");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success() && stdout.contains("1 passed"),
+            "inner run under `unshare -n` failed ({}): {stdout}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+
     /// The planar 2-DOF law (PSD frames, QP on the worker thread) allocates nothing either.
     #[test]
     fn realtime_cycle_does_not_allocate_planar() {
@@ -443,12 +482,28 @@ mod tests {
     }
 
     fn cycles_do_not_allocate(rel: &str) {
+        cycles_do_not_allocate_on(rel, None);
+    }
+
+    /// `udpm`: the node reads its own socket on that URL and the statuses come from a second
+    /// (publish-only) handle; otherwise everything goes over one memq:// handle.
+    fn cycles_do_not_allocate_on(rel: &str, udpm: Option<&str>) {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
         let cfg = config::load(&path).unwrap();
         let optimal = cfg.controller.kvs_law == controller::core::KvsLaw::Optimal;
-        let mut lcm = lcm::Lcm::memq().unwrap();
+        let (mut lcm, mut feeder, direct) = match udpm {
+            Some(url) => {
+                let (g, p) = rx::endpoint(url).unwrap().unwrap();
+                (
+                    lcm::Lcm::open(url).unwrap(),
+                    Some(lcm::Lcm::open(url).unwrap()),
+                    Some(rx::UdpmRx::open(g, p).unwrap()),
+                )
+            }
+            None => (lcm::Lcm::memq().unwrap(), None, None),
+        };
         let planar = cfg.runtime.psd_plane_z_m.is_some();
-        let mut node = ControllerNode::new(&mut lcm, cfg).unwrap();
+        let mut node = ControllerNode::new(&mut lcm, cfg, direct).unwrap();
         let n = if planar { 2 } else { 6 };
         let mut st = JointStatus {
             session_id: 1,
@@ -483,12 +538,13 @@ mod tests {
             for k in from..to {
                 st.seq = k;
                 st.utime = k * 1000;
-                lcm.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
+                let f = feeder.as_mut().unwrap_or(&mut *lcm);
+                f.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
                 if k % 33 == 0 {
                     cam.capture_utime = (k - 33).max(0) * 1000;
                     cam.publish_utime = k * 1000;
                     cam.seq = k / 33;
-                    lcm.publish(channels::HIL_CAMERA, &cam).unwrap();
+                    f.publish(channels::HIL_CAMERA, &cam).unwrap();
                 }
                 node.realtime_cycle(lcm, k * 1000).unwrap();
                 node.finish_cycle(lcm, 10.0).unwrap();
@@ -497,7 +553,9 @@ mod tests {
         run(&mut lcm, &mut node, 0, 500);
         let n = counting::count(|| run(&mut lcm, &mut node, 500, 5500));
         let c = node.counters();
-        assert_eq!(c.running, 5500, "{c:?}");
+        // Over udpm a datagram may land a cycle late: then that cycle reuses the last status.
+        assert!(c.running >= 5490, "{c:?}");
+        assert_eq!((c.undecodable, c.not_lcm, c.malformed), (0, 0, 0), "{c:?}");
         assert!(c.camera_used > 100 && c.camera_dropped == 0, "{c:?}");
         assert_eq!(n, 0, "{n} allocations in 5000 cycles");
         assert_eq!(node.qp_counters().is_some(), optimal);
