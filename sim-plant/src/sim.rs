@@ -328,6 +328,21 @@ impl Simulation {
         self.capture();
     }
 
+    /// Advances one 1 ms step with torques decided elsewhere (the `virtual-drives` power
+    /// stages), bypassing the command gate, arming and brakes of [`step`](Self::step); target,
+    /// truth and camera advance exactly as there. Fails only if `tau_motor` has the wrong length.
+    pub fn step_with_torque(&mut self, tau_motor: &[f64]) -> Result<(), ConfigError> {
+        self.plant.step(tau_motor, STEP_US as f64 * 1e-6)?;
+        self.now_us += STEP_US;
+        self.status_seq += 1;
+        if let TargetSim::Swinging(t) = &mut self.target {
+            t.step(STEP_US as f64 * 1e-6);
+        }
+        self.refresh_truth();
+        self.capture();
+        Ok(())
+    }
+
     fn refresh_truth(&mut self) {
         self.truth = match &self.target {
             TargetSim::Swinging(t) => t.truth(),

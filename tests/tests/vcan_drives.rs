@@ -4,8 +4,11 @@
 //!
 //! One guest boot serves every test here: the first test to run boots it and runs, in order,
 //! the `functional` program (6 joints on vcan0 + vcan1, with `candump -L` recording both
-//! buses), the `faults` program (2 joints on vcan0, with injected faults) and the 10 s `timing`
-//! program; each test then asserts on its section of the output. The guest runs under host
+//! buses), the `faults` program (2 joints on vcan0; faults injected over LCM once the drives
+//! are in the state each step starts from, every step waiting for its events with deadlines
+//! of seconds, so guest stalls slow it down but do not fail it) and the 10 s `timing` program;
+//! each test then asserts on its section of the output. Only the timing assertion is behind
+//! `rt-acceptance`. The guest runs under host
 //! SCHED_FIFO like `vcan_rt`, and the two processes under guest SCHED_FIFO.
 //!
 //! `virtual-drives` is a binary of sim-plant, so cargo gives this crate no
@@ -282,18 +285,18 @@ fn plant_gets_scaled_signed_clamped_torque() {
 fn tpdo_position_matches_plant_encoder() {
     let b = section("functional");
     let l = lines(b, "position_check")[0];
-    // 300 ms of six drives, every TPDO joined with the drives' record of the plant encoder.
+    // 300 ms of six drives, every TPDO joined with the drives' record of the plant encoder
+    // (a TPDO that came after the next SYNC, `late`, with the record of a SYNC before).
     assert!(num(l, "compared") >= 6.0 * 280.0, "{l}");
     assert_eq!(num(l, "mismatched"), 0.0, "{l}");
+    eprintln!("{l}");
     assert_eq!(num(l, "missing"), 0.0, "{l}");
 }
 
-#[cfg(feature = "rt-acceptance")]
 fn event_lines<'a>(b: &'a str, phase: &str) -> Vec<&'a str> {
     lines(b, &format!("event phase={phase} "))
 }
 
-#[cfg(feature = "rt-acceptance")]
 #[test]
 fn drive_fault_emcy_and_fault_reset() {
     let b = section("faults");
@@ -337,27 +340,27 @@ fn drive_fault_emcy_and_fault_reset() {
     assert_eq!(num(l, "applied_while_faulted"), 0.0, "{l}");
 }
 
-#[cfg(feature = "rt-acceptance")]
 #[test]
 fn corrupted_dropped_and_delayed_frames_are_counted() {
     let b = section("faults");
     let n1 = line_with(b, "frame_errors", "node", "1");
     let n2 = line_with(b, "frame_errors", "node", "2");
-    // Node 2's TPDO at SYNC 600 lost its last byte: one undecodable frame.
+    // Node 2's TPDO at SYNC 1000 lost its last byte: one undecodable frame.
     assert_eq!(num(n2, "bad_frames"), 1.0, "{n2}");
-    // Node 1 dropped three frames from SYNC 700 (TPDOs, or a heartbeat among them); cycles
-    // missed for timing reasons in these 600 cycles add to the count.
+    // Node 1 dropped three frames from SYNC 1100 (TPDOs, or a heartbeat among them); cycles
+    // missed for timing reasons in these cycles add to the count.
     let m1 = num(n1, "missed_feedback");
     assert!(m1 >= 2.0, "{n1}");
     assert_eq!(num(n1, "bad_frames"), 0.0, "{n1}");
-    // Node 2: the truncated TPDO leaves one cycle without feedback, and so does the onset of
-    // the 1.5 ms delay from SYNC 800. A steady delay is not seen as missed: a (stale) TPDO still
-    // arrives every cycle, which only a SYNC counter or timestamps could tell apart.
+    // Node 2: the truncated TPDO leaves one cycle without feedback. The 1.5 ms delay from
+    // SYNC 1200 to 1250 is seen through the SYNC counter echo: each of those ~50 TPDOs answers
+    // the SYNC before the last one, so it is stale and its cycle counts as missed.
     let m2 = num(n2, "missed_feedback");
-    assert!(m2 >= 2.0, "{n2}");
+    let s2 = num(n2, "stale_feedback");
+    assert!(m2 >= 46.0, "{n2}");
+    assert!((45.0..=60.0).contains(&s2), "{n2}");
 }
 
-#[cfg(feature = "rt-acceptance")]
 #[test]
 fn sync_loss_faults_the_drives() {
     let b = section("faults");
@@ -372,14 +375,17 @@ fn sync_loss_faults_the_drives() {
     assert!(lines(b, "rearm_after_sync_loss_us").len() == 1, "{b}");
 }
 
-#[cfg(feature = "rt-acceptance")]
 #[test]
 fn heartbeat_loss_is_detected() {
     let b = section("faults");
     let l = lines(b, "heartbeat_loss_detected_us")[0];
-    // Producer 100 ms, consumer timeout 250 ms: lost within 250 ms of the last heartbeat.
+    // Producer 100 ms, consumer timeout 250 ms: lost 250 ms after the last heartbeat, not
+    // before (plus the loop's lateness; 100 ms is room for guest stalls) ...
+    let age = num(l, "last_heartbeat_age_us");
+    assert!((250_000.0..=350_000.0).contains(&age), "{l}");
+    // ... and that heartbeat came at most one producer period before the silence.
     let us = num(l, "since_silent_us");
-    assert!(us <= 260_000.0, "{l}");
+    assert!(us <= 450_000.0, "{l}");
     let ev = event_lines(b, "heartbeat");
     assert!(
         ev.iter().any(|l| l.contains("heartbeat_lost node=2")),
@@ -392,17 +398,22 @@ fn heartbeat_loss_is_detected() {
     );
 }
 
-/// Measured in the UML guest on this 2-core host while other builds ran: 96.7 % to 99.77 %
-/// of cycles complete (p50 SYNC->TPDO 194-574 µs); under heavy host load as low as 50 %.
-/// Each guest syscall is a ptrace round trip, so the figure follows host load; the 99.9 % goal
-/// is asserted as specified.
+/// `on_time`: cycles in which every drive's TPDO, naming that cycle's SYNC by the SYNC
+/// counter echo, arrived before the master sent the next SYNC. After a stall of the guest the
+/// master skips the slots that passed instead of sending a burst (`skipped_slots`;
+/// `on_time_of_slots` counts them as misses). Measured in the UML guest on this 2-core host
+/// while other engineers built and ran guests: on_time 1.00000 in 3 runs of 3 (SYNC->TPDO p50
+/// 228-403 µs), with 24 to 383 skipped slots: whole-guest stalls of up to 48 ms, which come
+/// from the host (a second guest on the same CPU at the same FIFO priority) and which no
+/// process in the guest can make up for. So the test stays behind `rt-acceptance`.
 #[cfg(feature = "rt-acceptance")]
 #[test]
 fn every_sync_answered_within_the_cycle() {
     let b = section("timing");
     let l = lines(b, "timing")[0];
     eprintln!("10 s at 1 kHz, 6 drives on 2 buses: {l}");
-    assert!(num(l, "cycles") >= 9_900.0, "{l}");
+    // At most 5 % of the 10 000 slots lost to stalls, and 99.9 % of the SYNCs sent answered.
+    assert!(num(l, "cycles") >= 9_500.0, "{l}");
     let on_time = num(l, "on_time");
     assert!(
         on_time >= 0.999,

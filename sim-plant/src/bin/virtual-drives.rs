@@ -21,6 +21,15 @@
 //! `drop-rx=<frames>`, `delay-tx=<us>` (0 ends it), `silent`, `talk`, `fault=<code>`,
 //! `corrupt=<frames>` (bits flipped), `truncate=<frames>` (last byte dropped).
 //!
+//! The same specs arrive over LCM with `--inject-lcm-url URL`: a `hil.operator_command` on
+//! `HIL_DRIVE_INJECT` whose `source` is the spec (`ms:0:<node>:<action>` acts at once). That
+//! handle subscribes, so it belongs on a URL of its own.
+//!
+//! LCM out (`--lcm`, on by default; `--lcm false` for CAN only): after each physics step the
+//! camera measurements that are due and the target truth go out on `HIL_CAMERA` and
+//! `HIL_TARGET_TRUTH` of `--lcm-url` (default `lcm::DEFAULT_URL`), converted as in the sim
+//! topology, on a handle that never subscribes (one `sendto` per message).
+//!
 //! `--trace FILE` records, per drive and SYNC, what the plant got and what the drive sent back
 //! (written at exit; the buffer is allocated up front, nothing allocates in the loop).
 //! `--exit-after-sync-silence-ms` ends the process when the master stops sending SYNC.
@@ -38,7 +47,12 @@ use canopen::drive::{Corruption, DriveConfig, PlantFeedback, VirtualDrive};
 use canopen::{Frame, Instant};
 use clap::Parser;
 use sim_plant::plant::Plant;
-use sim_plant::scenario::{Scenario, ScenarioError};
+use sim_plant::scenario::Scenario;
+use sim_plant::sim::Simulation;
+
+#[path = "../drives_lcm.rs"]
+mod drives_lcm;
+use drives_lcm::{CellPublisher, InjectListener};
 
 #[derive(Parser, Debug)]
 #[command(about = "CiA 402 virtual servo drives on SocketCAN, driven by the sim-plant physics")]
@@ -69,6 +83,20 @@ struct Args {
     /// Run under SCHED_FIFO at this priority (inside the test guest).
     #[arg(long)]
     rt_priority: Option<i32>,
+    /// Publish the camera (HIL_CAMERA) and the target truth (HIL_TARGET_TRUTH) over LCM, as
+    /// the sim topology's plant does, so a controller closes the loop over the hil topology.
+    /// On by default; `--lcm false` turns it off.
+    #[arg(long, default_value_t = true, num_args = 0..=1, default_missing_value = "true",
+          action = clap::ArgAction::Set)]
+    lcm: bool,
+    /// LCM URL the camera and truth are published on (a publish-only handle).
+    #[arg(long, default_value = lcm::DEFAULT_URL)]
+    lcm_url: String,
+    /// Take fault injections (`--inject` specs in the `source` of a hil.operator_command on
+    /// HIL_DRIVE_INJECT) from this LCM URL. Off by default; use a URL of its own (another
+    /// port), since a subscribing handle receives every message sent to its group.
+    #[arg(long)]
+    inject_lcm_url: Option<String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -170,6 +198,8 @@ struct TraceRow {
 const STEP_US: u64 = 1000;
 /// Steps taken back to back after a stall before the grid restarts.
 const MAX_CATCH_UP: u32 = 5;
+/// Injections LCM may add over a run.
+const MAX_LCM_INJECTIONS: usize = 256;
 
 struct Joint {
     drive: VirtualDrive,
@@ -188,33 +218,15 @@ fn main() -> anyhow::Result<()> {
     run(args, injections)
 }
 
-fn load_plant(path: &std::path::Path) -> anyhow::Result<Plant> {
+fn load_sim(path: &std::path::Path) -> anyhow::Result<Simulation> {
     let s = Scenario::load(path)?;
-    let read = |p: &std::path::Path| {
-        std::fs::read_to_string(p).map_err(|source| ScenarioError::Read {
-            path: p.to_owned(),
-            source,
-        })
-    };
-    let urdf = read(&s.robot.urdf)?;
-    let drives_path = s
-        .robot
-        .drives
-        .clone()
-        .unwrap_or_else(|| s.robot.urdf.with_file_name("drives.toml"));
-    let drives = if s.robot.drives.is_some() || drives_path.exists() {
-        Some(read(&drives_path)?)
-    } else {
-        None
-    };
-    let name = s.robot.urdf.display().to_string();
-    Plant::new(&urdf, drives.as_deref(), &name, &s.plant, &s.initial)
-        .with_context(|| format!("building the plant of {}", path.display()))
+    Simulation::from_scenario(&s)
+        .with_context(|| format!("building the cell of {}", path.display()))
 }
 
 fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
-    let mut plant = load_plant(&args.scenario)?;
-    let n = plant.nv();
+    let mut sim = load_sim(&args.scenario)?;
+    let n = sim.plant().nv();
     if n == 0 || n > 127 {
         bail!("{}: {n} joints, want 1..=127", args.scenario.display());
     }
@@ -236,7 +248,7 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
         .map(|i| CanLinux::open(i, args.fd))
         .collect::<Result<Vec<_>, _>>()?;
     let mut joints = Vec::with_capacity(n);
-    for (i, j) in plant.model().joints().iter().enumerate() {
+    for (i, j) in sim.plant().model().joints().iter().enumerate() {
         let node = NodeId::new(i as u8 + 1).map_err(|e| anyhow::anyhow!("node {}: {e}", i + 1))?;
         let rated_mnm = (j.drive.torque_limit * 1000.0).round();
         if !(rated_mnm >= 1.0 && rated_mnm <= u32::MAX as f64) {
@@ -277,8 +289,26 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
         trace.resize(cap, TraceRow::default());
         trace.clear();
     }
-    let refs: Vec<&CanLinux> = buses.iter().collect();
-    let mut poller = Poller::new(&refs);
+    let mut lcm_out = if args.lcm {
+        Some(lcm::Lcm::open(&args.lcm_url).with_context(|| format!("--lcm-url {}", args.lcm_url))?)
+    } else {
+        None
+    };
+    let mut publisher = CellPublisher::default();
+    let mut listener = match &args.inject_lcm_url {
+        Some(url) => {
+            Some(InjectListener::open(url).with_context(|| format!("--inject-lcm-url {url}"))?)
+        }
+        None => None,
+    };
+    // LCM injections join the configured ones; room is reserved so none reallocates the list.
+    injections.reserve(MAX_LCM_INJECTIONS);
+    let mut fds: Vec<std::os::fd::RawFd> = buses.iter().map(|b| b.raw_fd()).collect();
+    if let Some(l) = &listener {
+        fds.push(l.fileno());
+    }
+    let lcm_bit = 1u64 << buses.len();
+    let mut poller = Poller::from_fds(&fds);
     eprintln!(
         "virtual-drives: {n} joints on {} ({} per bus){}",
         ifaces.join(","),
@@ -288,7 +318,7 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
 
     let t0 = clock::now();
     for j in &mut joints {
-        feed(j, &plant);
+        feed(j, sim.plant());
         j.drive.power_on(t0);
     }
     let mut stats = LoopStats::default();
@@ -333,6 +363,11 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
         }
         // The answers go out first; the physics runs in the same wake-up, after them.
         flush(&mut joints, &mut buses, &mut stats);
+        if mask & lcm_bit != 0
+            && let Some(l) = &mut listener
+        {
+            take_lcm_injections(l, &mut injections, n, &mut stats)?;
+        }
         if now >= next_step {
             let late = now.micros_since(next_step);
             stats.max_late_us = stats.max_late_us.max(late);
@@ -347,9 +382,18 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                 for (t, j) in tau.iter_mut().zip(&joints) {
                     *t = j.drive.applied_torque_nm();
                 }
-                plant.step(&tau, STEP_US as f64 * 1e-6)?;
+                sim.step_with_torque(&tau)?;
                 for j in &mut joints {
-                    feed(j, &plant);
+                    feed(j, sim.plant());
+                }
+                if let Some(l) = &mut lcm_out
+                    && let Err(e) = publisher.publish(&mut sim, l)
+                {
+                    // UDP send errors (no route, a full buffer) cost a message, not the run.
+                    stats.lcm_errors += 1;
+                    if stats.lcm_errors == 1 {
+                        eprintln!("virtual-drives: LCM publish: {e}");
+                    }
                 }
                 next_step = next_step.add_micros(STEP_US);
                 steps_done += 1;
@@ -387,14 +431,19 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     flush(&mut joints, &mut buses, &mut stats);
     let mut msg = format!(
         "virtual-drives: done after {:.3} s of plant time; syncs {:?}; steps late >1 ms {}, \
-         max lateness {} us, grid restarts {}; drive events {}; tx dropped {}",
-        plant.time(),
+         max lateness {} us, grid restarts {}; drive events {}; tx dropped {}; LCM published \
+         {:?} (camera, truth), errors {}, injections {} taken {} refused",
+        sim.plant().time(),
         syncs,
         stats.late_steps,
         stats.max_late_us,
         stats.restarts,
         stats.events,
-        stats.tx_dropped
+        stats.tx_dropped,
+        publisher.published,
+        stats.lcm_errors,
+        stats.lcm_injections,
+        stats.lcm_injections_refused as usize + listener.as_ref().map_or(0, |l| l.dropped()),
     );
     for (b, bus) in buses.iter().enumerate() {
         msg.push_str(&format!("; {} {:?}", ifaces[b], bus.stats()));
@@ -411,6 +460,10 @@ struct LoopStats {
     late_steps: u64,
     /// Stalls after which the physics grid restarted instead of catching up.
     restarts: u64,
+    lcm_errors: u64,
+    /// Injections taken from LCM, and those refused (bad spec, node, or list full).
+    lcm_injections: u64,
+    lcm_injections_refused: u64,
     max_late_us: u64,
     events: u64,
     tx_dropped: u64,
@@ -472,6 +525,34 @@ fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
             stats.tx_dropped += (k - bus.send_batch(&batch[..k]).unwrap_or(0)) as u64;
         }
     }
+}
+
+/// Takes the injection specs LCM delivered; a bad one is reported and skipped, never fatal.
+fn take_lcm_injections(
+    l: &mut InjectListener,
+    injections: &mut Vec<Injection>,
+    n: usize,
+    stats: &mut LoopStats,
+) -> anyhow::Result<()> {
+    while let Some(spec) = l.poll().context("LCM injection listener")? {
+        let refused = match parse_injection(&spec) {
+            Ok(i) if i.node as usize > n => Some(format!("node {} does not exist", i.node)),
+            Ok(_) if injections.len() == injections.capacity() => Some("list full".into()),
+            Ok(i) => {
+                injections.push(i);
+                None
+            }
+            Err(e) => Some(e.to_string()),
+        };
+        match refused {
+            None => stats.lcm_injections += 1,
+            Some(why) => {
+                stats.lcm_injections_refused += 1;
+                eprintln!("virtual-drives: LCM injection {spec:?} refused: {why}");
+            }
+        }
+    }
+    Ok(())
 }
 
 fn apply_injections(

@@ -107,6 +107,8 @@ struct Rig {
     incomplete: Vec<(u64, u32)>,
     /// Cycles closed only after yielding the CPU once to a drive that had not run yet.
     yielded_cycles: u64,
+    /// [`MasterConfig::sync_counter`] for the masters [`Rig::set_rated`] builds.
+    sync_counter: Option<u8>,
 }
 
 /// An empty Vec whose `cap` elements have been written once, so that pushing in the 1 kHz loop
@@ -177,6 +179,7 @@ impl Rig {
             skipped_slots: 0,
             incomplete: Vec::with_capacity(64),
             yielded_cycles: 0,
+            sync_counter: None,
         })
     }
 
@@ -193,7 +196,9 @@ impl Rig {
                     counts_per_rev: 1 << 20,
                 })
                 .collect();
-            bus.master = DriveMaster::new(MasterConfig::new(setups)).map_err(|e| e.to_string())?;
+            let mut cfg = MasterConfig::new(setups);
+            cfg.sync_counter = self.sync_counter;
+            bus.master = DriveMaster::new(cfg).map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -331,7 +336,9 @@ impl Rig {
         if now >= self.next_cycle {
             // Woken a whole period late: skip the slots that passed rather than catch up.
             let behind = now.micros_since(self.next_cycle) / 1000 + 1;
-            self.skipped_slots += behind;
+            if self.check_cycles {
+                self.skipped_slots += behind;
+            }
             self.next_cycle = self.next_cycle.add_micros(behind * 1000);
         }
         Ok(())
@@ -637,18 +644,29 @@ fn functional(args: &Args) -> Res<()> {
     let rows = finish_drives(child, &trace)?;
     // Join the master's feedback with the drives' trace on (node, SYNC number).
     let by_key: BTreeMap<(i64, i64), &[i64; 8]> = rows.iter().map(|r| ((r[0], r[1]), r)).collect();
-    let (mut compared, mut mismatched, mut missing) = (0, 0, 0);
+    // Without the SYNC counter (this run's SYNCs are the DBC's empty ones) a TPDO that
+    // arrived after the next SYNC went out is taken for that SYNC's answer: it must then
+    // match the row of one of the 3 SYNCs before (counted as `late`).
+    let (mut compared, mut mismatched, mut missing, mut late) = (0, 0, 0, 0);
     for fb in &rig.feedback {
-        match by_key.get(&(fb.node as i64, fb.sync as i64)) {
-            Some(r) if r[6] == fb.position as i64 => compared += 1,
+        let (node, sync, pos) = (fb.node as i64, fb.sync as i64, fb.position as i64);
+        match by_key.get(&(node, sync)) {
+            Some(r) if r[6] == pos => compared += 1,
             Some(_) => {
                 compared += 1;
-                mismatched += 1;
+                if (1..=3).any(|k| by_key.get(&(node, sync - k)).is_some_and(|r| r[6] == pos)) {
+                    late += 1;
+                } else {
+                    mismatched += 1;
+                }
             }
             None => missing += 1,
         }
     }
-    println!("position_check compared={compared} mismatched={mismatched} missing={missing}");
+    println!(
+        "position_check compared={compared} mismatched={mismatched} missing={missing} \
+         late={late}"
+    );
     // Torque the plant got while each drive was Operation Enabled (statusword & 0x6F == 0x27).
     for n in 1..=args.joints as i64 {
         let en: Vec<&[i64; 8]> = rows
@@ -716,22 +734,105 @@ fn run_to_sync(rig: &mut Rig, s: u64) -> Res<()> {
         .map(|_| ())
 }
 
+/// Any event of `rig.events[from..]` matching `f`.
+fn has_event(rig: &Rig, from: usize, f: impl Fn(&MasterEvent) -> bool) -> bool {
+    count_events(rig, from, f) > 0
+}
+
+fn is_state(e: &MasterEvent, n: u8, s: State) -> bool {
+    matches!(e, MasterEvent::StateChanged { node, to: Some(t), .. } if node.get() == n && *t == s)
+}
+
+fn is_emcy(e: &MasterEvent, n: u8, code: u16) -> bool {
+    matches!(e, MasterEvent::Emergency(em) if em.node.get() == n && em.error_code == code)
+}
+
+/// Fault reset on bus 0 until no drive is in Fault (the reset is the rising edge of bit 7 in
+/// one RPDO; under a stalled guest that RPDO can be overtaken by the next one, so it is
+/// repeated), within `timeout_ms`.
+fn reset_faults(rig: &mut Rig, timeout_ms: u64) -> Res<u64> {
+    let t0 = clock::now();
+    let end = t0.add_micros(timeout_ms * 1000);
+    loop {
+        rig.buses[0].master.fault_reset();
+        let r = rig.run_until("fault reset", 50, |r| {
+            let m = &r.buses[0].master;
+            (0..r.buses[0].nodes.len()).all(|i| m.drive_state(i) != Some(State::Fault))
+        });
+        if r.is_ok() {
+            return Ok(clock::now().micros_since(t0));
+        }
+        if clock::now() >= end {
+            return Err(format!(
+                "drives still in Fault {timeout_ms} ms after fault reset"
+            ));
+        }
+    }
+}
+
+/// Where the faults program sends its injections: a port of its own, so that the drives'
+/// subscribing handle sees nothing else.
+const INJECT_URL: &str = "udpm://239.255.76.67:7669?ttl=0";
+/// virtual-drives' injection channel (`sim-plant/src/drives_lcm.rs`).
+const INJECT_CHANNEL: &str = "HIL_DRIVE_INJECT";
+
+/// Sends `--inject` specs to the drives over LCM.
+struct Injector(lcm::Lcm);
+
+impl Injector {
+    fn send(&mut self, spec: &str) -> Res<()> {
+        let m = lcmtypes::hil::OperatorCommand {
+            utime: clock::now().as_micros() as i64,
+            source: spec.to_string(),
+            ..Default::default()
+        };
+        println!("inject spec={spec}");
+        self.0
+            .publish(INJECT_CHANNEL, &m)
+            .map_err(|e| format!("publishing injection {spec:?}: {e}"))
+    }
+}
+
+/// Brings every drive of bus 0 back to Operation Enabled (fault reset first if one is in
+/// Fault): a stall of the guest can have tripped a SYNC or heartbeat loss of its own.
+fn ensure_enabled(rig: &mut Rig, what: &str) -> Res<()> {
+    if rig.buses[0].master.is_armed() && rig.all(|m| m.all_enabled()) {
+        return Ok(());
+    }
+    println!("recover before={what}");
+    reset_faults(rig, 2000)?;
+    rig.run_until("heartbeats back", 2000, |r| {
+        let m = &r.buses[0].master;
+        let now = clock::now();
+        (0..r.buses[0].nodes.len()).all(|i| m.heartbeat_age_us(i, now).is_some_and(|a| a < 200_000))
+    })?;
+    rig.buses[0]
+        .master
+        .arm()
+        .map_err(|e| format!("re-arm before {what}: {e}"))?;
+    rig.run_until(&format!("enabled before {what}"), 2000, |r| {
+        r.all(|m| m.all_enabled())
+    })?;
+    Ok(())
+}
+
+/// The fault sequence. Each fault is injected over LCM once the drives are in the state the
+/// step starts from, and each step waits for the events it provokes with a deadline of
+/// seconds (the guest stalls for milliseconds, at times much longer), so only a fault that is
+/// not detected at all ends the program; the host test then fails on the missing line.
 fn faults(args: &Args) -> Res<()> {
     let trace = args.work_dir.join("faults.trace");
-    // Injection points in SYNCs of bus 0 (the first SYNC after NMT start is 1).
-    let inj: Vec<String> = [
-        "sync:200:1:fault=0x2310",
-        "sync:600:2:truncate=1",
-        "sync:700:1:drop-tx=3",
-        "sync:800:2:delay-tx=1500",
-        "sync:850:2:delay-tx=0",
-        "sync:1500:2:silent",
-    ]
-    .iter()
-    .flat_map(|s| ["--inject".to_string(), s.to_string()])
-    .collect();
-    let child = spawn_drives(args, &inj, &trace)?;
+    let mut inj = Injector(lcm::Lcm::open(INJECT_URL).map_err(|e| format!("{INJECT_URL}: {e}"))?);
+    // SYNC loss after 20 cycles without SYNC (the bench's setting): a stall of a few ms is not
+    // a SYNC loss; the SYNC-loss step below pauses 100 ms.
+    let extra: Vec<String> = ["--inject-lcm-url", INJECT_URL, "--sync-loss-cycles", "20"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let child = spawn_drives(args, &extra, &trace)?;
     let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    // SYNC with the CiA 301 counter: a steady TPDO delay shows as stale feedback.
+    rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
     rig.set_rated(&rated, 1000)?;
     start_and_arm(&mut rig)?;
@@ -741,10 +842,29 @@ fn faults(args: &Args) -> Res<()> {
             .set_torque(i, 0.0)
             .map_err(|e| e.to_string())?;
     }
-    // 1. Drive fault with EMCY at SYNC 200.
+    rig.run_ms(50)?;
+    // 1. Drive fault with EMCY: wait for the master to see Fault and the safety stop, and for
+    // node 2 to leave Operation Enabled.
+    ensure_enabled(&mut rig, "fault")?;
     let e0 = rig.events.len();
-    run_to_sync(&mut rig, 400)?;
+    inj.send("ms:0:1:fault=0x2310")?;
+    let r = rig.run_until(
+        "node 1 in Fault with EMCY 0x2310 and node 2 stopped",
+        5000,
+        |r| {
+            let m = &r.buses[0].master;
+            has_event(r, e0, |e| is_state(e, 1, State::Fault))
+                && has_event(r, e0, |e| is_emcy(e, 1, 0x2310))
+                && has_event(r, e0, |e| matches!(e, MasterEvent::SafetyStop { .. }))
+                && !matches!(
+                    m.drive_state(1),
+                    Some(State::OperationEnabled | State::QuickStopActive)
+                )
+        },
+    );
+    rig.run_ms(10)?;
     print_events(&rig, e0, "fault");
+    r?;
     let m = &rig.buses[0].master;
     println!(
         "after_fault armed={} quick_stopped={} state1={} state2={}",
@@ -755,71 +875,97 @@ fn faults(args: &Args) -> Res<()> {
     );
     // 2. Fault reset (no automatic re-enable), then re-arm.
     let e1 = rig.events.len();
-    rig.buses[0].master.fault_reset();
-    rig.run_ms(20)?;
+    let us = reset_faults(&mut rig, 2000)?;
+    let r = rig.run_until("EMCY 0x0000 from node 1", 1000, |r| {
+        has_event(r, e1, |e| is_emcy(e, 1, 0))
+    });
     let m = &rig.buses[0].master;
     println!(
-        "after_reset armed={} state1={} state2={}",
+        "after_reset armed={} state1={} state2={} reset_us={us}",
         m.is_armed(),
         state_name(m.drive_state(0)),
         state_name(m.drive_state(1))
     );
+    r?;
     rig.buses[0]
         .master
         .arm()
         .map_err(|e| format!("re-arm: {e}"))?;
-    let us = rig.run_until("re-enabled", 1000, |r| r.all(|m| m.all_enabled()))?;
+    let us = rig.run_until("re-enabled", 2000, |r| r.all(|m| m.all_enabled()))?;
     println!("rearm_to_enabled_us={us}");
     print_events(&rig, e1, "reset");
-    // 3. Corrupted (600), dropped (700..) and delayed (800..850) TPDOs.
+    // 3. Corrupted, dropped and delayed (50 cycles) TPDOs, at SYNC numbers of the drives'
+    // bus counted from now (the margin covers LCM delivery).
+    ensure_enabled(&mut rig, "frame errors")?;
+    let s0 = syncs(&rig);
     let before = [rig.buses[0].master.errors(0), rig.buses[0].master.errors(1)];
-    run_to_sync(&mut rig, 1000)?;
+    for (at, spec) in [
+        (50, "2:truncate=1"),
+        (150, "1:drop-tx=3"),
+        (250, "2:delay-tx=1500"),
+        (300, "2:delay-tx=0"),
+    ] {
+        inj.send(&format!("sync:{}:{spec}", s0 + at))?;
+    }
+    run_to_sync(&mut rig, s0 + 400)?;
     for (i, b) in before.iter().enumerate() {
         let (Some(b), Some(a)) = (b, rig.buses[0].master.errors(i)) else {
             continue;
         };
         println!(
-            "frame_errors node={} bad_frames={} missed_feedback={}",
+            "frame_errors node={} bad_frames={} missed_feedback={} stale_feedback={}",
             i + 1,
             a.bad_frames - b.bad_frames,
-            a.missed_feedback - b.missed_feedback
+            a.missed_feedback - b.missed_feedback,
+            a.stale_feedback - b.stale_feedback
         );
     }
-    // 4. SYNC loss: no SYNC for 20 ms while enabled.
+    // 4. SYNC loss: no SYNC for 100 ms while enabled (5 times the drives' 20 ms window);
+    // then wait for both SYNC-loss EMCYs.
+    ensure_enabled(&mut rig, "SYNC loss")?;
     let e2 = rig.events.len();
     rig.cycling = false;
-    rig.run_ms(20)?;
+    rig.run_ms(100)?;
     rig.start_cycling();
-    rig.run_ms(30)?;
+    let r = rig.run_until("SYNC-loss EMCY 0x8700 from both drives", 3000, |r| {
+        (1..=2).all(|n| has_event(r, e2, |e| is_emcy(e, n, 0x8700)))
+    });
+    rig.run_ms(10)?;
     print_events(&rig, e2, "sync_loss");
-    // Fault reset is a rising edge of controlword bit 7: under a stalled guest the RPDO that
-    // carries it can be overtaken by the next one, so it is repeated until no drive is in Fault.
-    for _ in 0..10 {
-        rig.buses[0].master.fault_reset();
-        rig.run_ms(20)?;
-        let m = &rig.buses[0].master;
-        if (0..2).all(|i| m.drive_state(i) != Some(State::Fault)) {
-            break;
-        }
-    }
+    r?;
+    reset_faults(&mut rig, 2000)?;
     rig.buses[0]
         .master
         .arm()
         .map_err(|e| format!("re-arm after SYNC loss: {e}"))?;
-    let us = rig.run_until("re-enabled after SYNC loss", 1000, |r| {
+    let us = rig.run_until("re-enabled after SYNC loss", 2000, |r| {
         r.all(|m| m.all_enabled())
     })?;
     println!("rearm_after_sync_loss_us={us}");
-    // 5. Node 2 goes silent at SYNC 1500: heartbeat loss.
-    run_to_sync(&mut rig, 1500)?;
+    // 5. Node 2 goes silent: heartbeat loss.
+    ensure_enabled(&mut rig, "heartbeat loss")?;
     let e3 = rig.events.len();
+    inj.send("ms:0:2:silent")?;
     let t_silent = clock::now();
-    let us = rig.run_until("heartbeat loss", 2000, |r| {
-        count_events(r, e3, |e| matches!(e, MasterEvent::HeartbeatLost { .. })) > 0
-    })?;
+    let r = rig.run_until("heartbeat loss", 3000, |r| {
+        has_event(r, e3, |e| matches!(e, MasterEvent::HeartbeatLost { .. }))
+    });
+    if let Err(e) = r {
+        print_events(&rig, e3, "heartbeat");
+        return Err(e);
+    }
+    let us = r?;
+    // How long after the last heartbeat it was declared lost (the consumer timeout, plus
+    // whatever the loop was late).
+    let (t_lost, _, _) = rig.events[e3..]
+        .iter()
+        .find(|(_, _, e)| matches!(e, MasterEvent::HeartbeatLost { .. }))
+        .copied()
+        .ok_or("heartbeat loss event vanished")?;
+    let age = rig.buses[0].master.heartbeat_age_us(1, t_lost).unwrap_or(0);
     println!(
-        "heartbeat_loss_detected_us={us} since_silent_us={}",
-        clock::now().micros_since(t_silent)
+        "heartbeat_loss_detected_us={us} since_silent_us={} last_heartbeat_age_us={age}",
+        t_lost.micros_since(t_silent)
     );
     rig.run_ms(10)?;
     print_events(&rig, e3, "heartbeat");
@@ -848,6 +994,8 @@ fn timing(args: &Args) -> Res<()> {
     let trace = args.work_dir.join("timing.trace");
     let child = spawn_drives(args, &[], &trace)?;
     let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    // With the SYNC counter an answer counts only for the SYNC it names, not a later one.
+    rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
     rig.set_rated(&rated, 1000)?;
     start_and_arm(&mut rig)?;
@@ -865,16 +1013,17 @@ fn timing(args: &Args) -> Res<()> {
     let on_time = rig.cycles_complete as f64 / rig.cycles_checked.max(1) as f64;
     let mut lat = rig.latency_us.clone();
     let mut late = rig.cycle_late_us.clone();
-    let missed: u64 = rig
+    let errors: Vec<_> = rig
         .buses
         .iter()
         .flat_map(|b| (0..b.nodes.len()).filter_map(|i| b.master.errors(i)))
-        .map(|e| e.missed_feedback)
-        .sum();
+        .collect();
+    let missed: u64 = errors.iter().map(|e| e.missed_feedback).sum();
+    let stale: u64 = errors.iter().map(|e| e.stale_feedback).sum();
     println!(
         "timing cycles={} complete={} on_time={on_time:.5} tpdo_latency_p50_us={} \
          p99_us={} max_us={} sync_late_p50_us={} p99_us={} max_us={} missed_feedback={missed} \
-         skipped_slots={} yielded_cycles={}",
+         stale_feedback={stale} skipped_slots={} on_time_of_slots={:.5} yielded_cycles={}",
         rig.cycles_checked,
         rig.cycles_complete,
         percentile(&mut lat, 0.5),
@@ -884,6 +1033,7 @@ fn timing(args: &Args) -> Res<()> {
         percentile(&mut late, 0.99),
         percentile(&mut late, 1.0),
         rig.skipped_slots,
+        rig.cycles_complete as f64 / (rig.cycles_checked + rig.skipped_slots).max(1) as f64,
         rig.yielded_cycles,
     );
     let list: Vec<String> = rig

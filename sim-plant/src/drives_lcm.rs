@@ -1,0 +1,207 @@
+//! The LCM side of the `virtual-drives` binary (included there with `#[path]`; the library
+//! does not export it).
+//!
+//! [`CellPublisher`]: the camera measurements (`HIL_CAMERA`) and the target truth
+//! (`HIL_TARGET_TRUTH`) of the [`Simulation`] the drives step, converted exactly as the sim
+//! topology's edge (`sim_plant::edge`) does, so a controller closes the loop over the hil
+//! topology as it does over the sim one. It only publishes: under liblcm's udpm every
+//! subscribing instance receives every message on the group (a receive thread and a notify
+//! pipe, about 5 syscalls per message), while a publish-only instance costs one `sendto`.
+//!
+//! [`InjectListener`]: fault injection over LCM. Operator messages (`hil::operator_command`)
+//! on [`INJECT_CHANNEL`] carry an `--inject` spec in `source` (command 0, no operator code).
+//! The listener needs its own subscribing handle; the binary opens it on a separate URL so that
+//! its receive thread sees only injection traffic, not the 1 kHz status and command streams.
+
+use crossbeam_channel::{Receiver, Sender, TrySendError};
+use lcm::Lcm;
+use lcmtypes::channels;
+use lcmtypes::hil::{CameraMeasurement as CameraMsg, OperatorCommand, TargetTruth};
+use sim_plant::camera::MeasurementKind;
+use sim_plant::sim::Simulation;
+
+/// Channel of the fault-injection messages (not one of `lcmtypes::channels`: only the virtual
+/// drives and test tools use it).
+pub const INJECT_CHANNEL: &str = "HIL_DRIVE_INJECT";
+
+/// Injection specs waiting for the loop; more are dropped (and counted).
+const INJECT_QUEUE: usize = 64;
+
+/// Reused messages for the camera and the truth; publishing allocates nothing once the
+/// encode buffer of the handle has grown to the message size.
+#[derive(Default)]
+pub struct CellPublisher {
+    camera: CameraMsg,
+    truth: TargetTruth,
+    truth_seq: i64,
+    /// Messages published so far (camera, truth).
+    pub published: (u64, u64),
+}
+
+impl CellPublisher {
+    /// Publishes the camera measurements due by the simulation's time now and the target truth
+    /// of the state now (call once per simulation step).
+    pub fn publish(&mut self, sim: &mut Simulation, lcm: &mut Lcm) -> lcm::Result<()> {
+        while let Some(m) = sim.poll_camera() {
+            let c = &mut self.camera;
+            c.capture_utime = m.capture_utime;
+            c.publish_utime = m.publish_utime;
+            c.seq = m.seq;
+            c.valid = m.valid;
+            c.kind = match m.kind {
+                MeasurementKind::StereoPose => CameraMsg::STEREO_POSE,
+                MeasurementKind::PsdPoint => CameraMsg::PSD_POINT,
+            };
+            c.position = m.position.into();
+            let q = m.orientation.quaternion();
+            c.orientation = [q.w, q.i, q.j, q.k];
+            c.image_point = m.image_point;
+            c.position_sigma = m.position_sigma;
+            c.orientation_sigma = m.orientation_sigma;
+            lcm.publish(channels::HIL_CAMERA, &self.camera)?;
+            self.published.0 += 1;
+        }
+        let tr = sim.truth();
+        let t = &mut self.truth;
+        t.utime = sim.now_us();
+        t.seq = self.truth_seq;
+        self.truth_seq += 1;
+        t.position = tr.pose.translation.vector.into();
+        t.velocity = tr.linear_velocity.into();
+        t.acceleration = tr.linear_acceleration.into();
+        let q = tr.pose.rotation.quaternion();
+        t.orientation = [q.w, q.i, q.j, q.k];
+        t.angular_velocity = tr.angular_velocity.into();
+        lcm.publish(channels::HIL_TARGET_TRUTH, &self.truth)?;
+        self.published.1 += 1;
+        Ok(())
+    }
+}
+
+/// Receives injection specs from [`INJECT_CHANNEL`] on its own handle.
+pub struct InjectListener {
+    lcm: Lcm,
+    rx: Receiver<String>,
+    dropped: Receiver<()>,
+}
+
+impl InjectListener {
+    /// Opens `url` and subscribes to [`INJECT_CHANNEL`].
+    pub fn open(url: &str) -> lcm::Result<Self> {
+        Self::with(Lcm::open(url)?)
+    }
+
+    /// Subscribes on an open handle (tests use `memq://`).
+    pub fn with(mut lcm: Lcm) -> lcm::Result<Self> {
+        let (tx, rx) = crossbeam_channel::bounded::<String>(INJECT_QUEUE);
+        let (dtx, dropped) = crossbeam_channel::bounded::<()>(INJECT_QUEUE);
+        let push = move |tx: &Sender<String>, m: OperatorCommand| {
+            if let Err(TrySendError::Full(_)) = tx.try_send(m.source) {
+                let _ = dtx.try_send(());
+            }
+        };
+        lcm.subscribe(INJECT_CHANNEL, move |_, m: OperatorCommand| push(&tx, m))?;
+        Ok(InjectListener { lcm, rx, dropped })
+    }
+
+    /// liblcm's fd: readable when a message waits (for the loop's `ppoll`).
+    pub fn fileno(&self) -> std::os::fd::RawFd {
+        self.lcm.fileno()
+    }
+
+    /// Dispatches what liblcm has queued (no waiting) and returns the next spec, if any.
+    pub fn poll(&mut self) -> lcm::Result<Option<String>> {
+        while self.lcm.handle_timeout(std::time::Duration::ZERO)? {}
+        Ok(self.rx.try_recv().ok())
+    }
+
+    /// Specs lost because the loop did not keep up.
+    pub fn dropped(&self) -> usize {
+        self.dropped.len()
+    }
+
+    /// The handle, for publishing into it in tests.
+    #[cfg(test)]
+    pub fn lcm_mut(&mut self) -> &mut Lcm {
+        &mut self.lcm
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lcmtypes::hil::CameraMeasurement;
+    use sim_plant::scenario::Scenario;
+    use std::sync::{Arc, Mutex};
+
+    fn sim() -> Simulation {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/scenarios/planar2dof_beacon.toml"
+        );
+        let s = Scenario::load(std::path::Path::new(path)).expect("scenario");
+        Simulation::from_scenario(&s).expect("simulation")
+    }
+
+    #[test]
+    fn camera_and_truth_follow_the_drives_steps() {
+        let mut sim = sim();
+        let mut lcm = Lcm::memq().unwrap();
+        let cams: Arc<Mutex<Vec<CameraMeasurement>>> = Arc::default();
+        let truths: Arc<Mutex<Vec<TargetTruth>>> = Arc::default();
+        let (c2, t2) = (cams.clone(), truths.clone());
+        lcm.subscribe(channels::HIL_CAMERA, move |_, m: CameraMeasurement| {
+            c2.lock().unwrap().push(m)
+        })
+        .unwrap();
+        lcm.subscribe(channels::HIL_TARGET_TRUTH, move |_, m: TargetTruth| {
+            t2.lock().unwrap().push(m)
+        })
+        .unwrap();
+        let mut p = CellPublisher::default();
+        let n = sim.plant().nv();
+        for _ in 0..200 {
+            sim.step_with_torque(&vec![0.0; n]).unwrap();
+            p.publish(&mut sim, &mut lcm).unwrap();
+            while lcm.handle_timeout(std::time::Duration::ZERO).unwrap() {}
+        }
+        let truths = truths.lock().unwrap();
+        assert_eq!(truths.len(), 200);
+        // One truth per 1 ms step, stamped with the simulation time.
+        assert_eq!(truths[0].utime, 1000);
+        assert_eq!(truths[199].utime, 200_000);
+        assert_eq!(truths[199].seq, 199);
+        assert_eq!(
+            truths[199].position,
+            <[f64; 3]>::from(sim.truth().pose.translation.vector)
+        );
+        // The scenario's camera rate over 0.2 s, in capture order.
+        let cams = cams.lock().unwrap();
+        assert!(!cams.is_empty());
+        assert_eq!(p.published, (cams.len() as u64, 200));
+        assert!(cams.windows(2).all(|w| w[1].seq > w[0].seq));
+        assert!(cams.iter().all(|c| c.publish_utime >= c.capture_utime));
+        // Wrong torque length is an error, not a panic.
+        assert!(sim.step_with_torque(&[0.0]).is_err() || n == 1);
+    }
+
+    #[test]
+    fn injection_specs_arrive_over_lcm() {
+        let mut l = InjectListener::with(Lcm::memq().unwrap()).unwrap();
+        assert_eq!(l.poll().unwrap(), None);
+        for spec in ["ms:0:2:silent", "sync:300:1:fault=0x2310"] {
+            let m = OperatorCommand {
+                source: spec.into(),
+                ..Default::default()
+            };
+            l.lcm_mut().publish(INJECT_CHANNEL, &m).unwrap();
+        }
+        assert_eq!(l.poll().unwrap().as_deref(), Some("ms:0:2:silent"));
+        assert_eq!(
+            l.poll().unwrap().as_deref(),
+            Some("sync:300:1:fault=0x2310")
+        );
+        assert_eq!(l.poll().unwrap(), None);
+        assert_eq!(l.dropped(), 0);
+    }
+}
