@@ -214,6 +214,12 @@ impl Controller {
         self.optimal.as_ref().map(|_| self.ref3.last_solve_time)
     }
 
+    /// Interior-point iterations of the newest QP plan the optimal law received (0 before the
+    /// first); `None` for the Jacobian law. For the binary's controller status.
+    pub fn optimal_last_iterations(&self) -> Option<u32> {
+        self.optimal.as_ref().map(|o| o.0.last_iterations())
+    }
+
     /// Pose of the camera in the world for motor angles `q`.
     pub fn camera_pose(&mut self, q: &[f64; 6]) -> Option<Isometry3<f64>> {
         forward_kinematics(&self.model, &mut self.data, q, Coordinates::Motor).ok()?;

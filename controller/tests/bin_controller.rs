@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use lcm::Lcm;
 use lcmtypes::channels;
-use lcmtypes::hil::{JointCommand, JointStatus, KvsReference};
+use lcmtypes::hil::{ControllerStatus, JointCommand, JointStatus, KvsReference};
 use robot_model::{AnthropomorphicArm, Coordinates, Model};
 use sim_plant::edge::PlantNode;
 use sim_plant::scenario::Scenario;
@@ -266,6 +266,13 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
         d2.lock().unwrap().push((m.seq, m.tau_demand));
     })
     .unwrap();
+    let statuses: Shared<ControllerStatus> = Arc::default();
+    let st2 = statuses.clone();
+    lcm.subscribe(
+        channels::HIL_CONTROLLER_STATUS,
+        move |_, m: ControllerStatus| st2.lock().unwrap().push(m),
+    )
+    .unwrap();
     let mut child = spawn_controller(&cfg, "lockstep", seconds);
     node.publish(&mut lcm).unwrap();
     let mut dist = Vec::with_capacity(steps as usize);
@@ -350,6 +357,10 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
             .unwrap_or_else(|| panic!("no QP counters in: {err}"));
         assert!(applied >= 80, "plans applied {applied}");
         assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
+        let st = statuses.lock().unwrap();
+        let last = st.last().expect("controller_status");
+        assert_eq!(last.qp_status, ControllerStatus::QP_SOLVED, "{last:?}");
+        assert!(last.qp_iterations > 0, "{last:?}");
     }
     Tracking {
         rms_last_1s: rms_1s,
@@ -414,6 +425,13 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
     lcm.subscribe(channels::HIL_KVS_REFERENCE, move |_, m: KvsReference| {
         r2.lock().unwrap().push(m)
     })
+    .unwrap();
+    let statuses: Shared<ControllerStatus> = Arc::default();
+    let s2 = statuses.clone();
+    lcm.subscribe(
+        channels::HIL_CONTROLLER_STATUS,
+        move |_, m: ControllerStatus| s2.lock().unwrap().push(m),
+    )
     .unwrap();
     let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
     node.publish(&mut lcm).unwrap();
@@ -533,6 +551,22 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
     // One plan per 30 Hz frame: 89 in 3 s.
     assert!(applied >= 80, "plans applied {applied}");
     assert!(err.contains("camera_dropped: 0"), "{err}");
+    // controller_status at 10 Hz: compute percentiles and the QP's iterations.
+    let statuses = statuses.lock().unwrap();
+    assert!(statuses.len() >= 25, "{} statuses", statuses.len());
+    let last = statuses.last().unwrap();
+    println!("planar last controller_status: {last:?}");
+    assert_eq!(
+        (last.mode, last.num_joints, last.window_cycles),
+        (ControllerStatus::MODE_RUNNING, 2, 100)
+    );
+    assert_eq!(last.qp_status, ControllerStatus::QP_SOLVED);
+    assert!(last.qp_iterations > 0, "{last:?}");
+    assert!(last.compute_time_p50_us > 0.0, "{last:?}");
+    assert!(
+        last.compute_time_p50_us <= last.compute_time_p99_us,
+        "{last:?}"
+    );
 }
 
 fn status(seq: i64, session: i64) -> JointStatus {

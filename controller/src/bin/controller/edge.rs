@@ -376,11 +376,12 @@ impl ControllerNode {
         }
     }
 
-    /// Solve time of the newest QP plan of the session [s], for the optimal law.
-    fn qp_last_solve_time(&self) -> Option<f64> {
+    /// Solve time [s] and interior-point iterations of the newest QP plan of the session, for
+    /// the optimal law.
+    fn qp_last_solve(&self) -> Option<(f64, u32)> {
         match self.ctl.as_ref()? {
-            Law::Arm(c) => c.optimal_last_solve_time(),
-            Law::Planar(p) => Some(p.last_solve_time()),
+            Law::Arm(c) => c.optimal_last_solve_time().zip(c.optimal_last_iterations()),
+            Law::Planar(p) => Some((p.last_solve_time(), p.last_iterations())),
         }
     }
 
@@ -748,7 +749,7 @@ impl ControllerNode {
 
     fn publish_status(&mut self, lcm: &mut Lcm, s: &RawStatus, gate: Gate) -> anyhow::Result<()> {
         let w = std::mem::take(&mut self.window);
-        let qp = self.qp_counters().zip(self.qp_last_solve_time());
+        let qp = self.qp_counters().zip(self.qp_last_solve());
         let st = &mut self.status;
         st.utime = s.utime;
         st.seq = self.status_seq;
@@ -777,7 +778,7 @@ impl ControllerNode {
         st.compute_time_p99_us = self.window_compute.quantile(0.99);
         self.window_compute.clear();
         st.saturation.copy_from_slice(&w.saturation[..self.n]);
-        if let Some((c, solve_s)) = qp {
+        if let Some((c, (solve_s, iterations))) = qp {
             let p = self.last_qp;
             st.qp_status = if c.infeasible > p.infeasible {
                 ControllerStatus::QP_INFEASIBLE
@@ -791,6 +792,7 @@ impl ControllerNode {
             let t = solve_s * 1e6;
             st.qp_solve_time_us = t;
             st.qp_solve_time_max_us = st.qp_solve_time_max_us.max(t);
+            st.qp_iterations = iterations.min(i32::MAX as u32) as i32;
             st.qp_fallbacks = c.fallback_steps as i64;
             self.last_qp = c;
         }

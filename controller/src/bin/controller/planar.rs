@@ -186,6 +186,11 @@ impl PlanarController {
         self.ref3.last_solve_time
     }
 
+    /// Interior-point iterations of the newest QP plan received.
+    pub fn last_iterations(&self) -> u32 {
+        self.kvs.last_iterations()
+    }
+
     /// World pose of the camera frame at `q`.
     fn camera_pose(&mut self, q: &[f64; 2]) -> Option<Isometry3<f64>> {
         forward_kinematics(&self.model, &mut self.data, q, Coordinates::Motor).ok()?;
