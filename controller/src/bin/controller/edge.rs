@@ -2,9 +2,10 @@
 //! library's structs, decides armed / stale / running, and publishes. The library never sees
 //! LCM; pacing (clock or lockstep) is `main`'s job, which passes the monotonic time in.
 //!
-//! No allocation per cycle: statuses and camera frames decode in place (`subscribe_into`) and
-//! are copied into fixed-size structs on a bounded channel; outgoing messages are built once
-//! with `num_joints`-element vectors and overwritten.
+//! No allocation per cycle: statuses and camera frames decode in place (from the own udpm
+//! socket, [`crate::rx`], or liblcm's `subscribe_into` for memq://) and are copied into
+//! fixed-size structs on a bounded channel; outgoing messages are built once with
+//! `num_joints`-element vectors and overwritten.
 //!
 //! The robot comes from `runtime.robot_dir`: a 6-joint model runs the library's 6-DOF
 //! `Controller`, a 2-joint planar arm runs [`PlanarController`] (Fig 10). For the planar arm

@@ -1,19 +1,22 @@
-//! `controller`: the paper's VSDC + KVS + RDC cascade as an LCM process. Subscribes
+//! `controller`: the paper's VSDC + KVS + RDC cascade as an LCM process. Reads
 //! HIL_JOINT_STATUS and HIL_CAMERA, publishes HIL_JOINT_COMMAND every cycle (zero torque while
-//! not armed or when the status is stale), HIL_KVS_REFERENCE and HIL_TARGET_ESTIMATE (optionally
-//! decimated) and HIL_CONTROLLER_STATUS at ~10 Hz. Real-time mode runs 1 kHz on absolute
-//! CLOCK_MONOTONIC deadlines; lockstep mode answers each joint status with one command, for a
-//! plant in lockstep. The LCM handle stays on this thread; the QP worker is the library's.
+//! not armed or when the status is stale), HIL_KVS_REFERENCE (with the unclamped torque demand)
+//! and HIL_TARGET_ESTIMATE (optionally decimated) and HIL_CONTROLLER_STATUS at ~10 Hz. The robot
+//! of the config picks the law: the 6-DOF arm (`core::Controller`) or the planar 2-DOF arm
+//! ([`planar`]). Real-time mode runs 1 kHz on absolute CLOCK_MONOTONIC deadlines; lockstep mode
+//! answers each joint status with one command, for a plant in lockstep.
 //!
-//! controller_status carries the compute time's mean, max, p50 and p99 per window (1 us bins);
-//! the exit summary prints p50/p99/max over the whole run. Known limits: in lockstep a camera frame the
-//! plant publishes right after a status may reach the next cycle instead (it carries its capture
-//! time, so VSDC places it correctly, but runs over udpm are not bit-for-bit repeatable).
-//! The Controller is rebuilt (allocating) once per arming session, never inside a session.
-//! `sim-plant/scenarios/m16ib_swinging.toml` as shipped starts at J5 = 0 with the sensor ahead
-//! of W, and the arm falls under gravity until the bench arms it (~0.3 s), by which time the
-//! target has left the field of view: see `[runtime]` in configs/ for the camera re-expression
-//! that works once the plant file starts off the singularity with the sensor set back.
+//! Syscalls per cycle matter (in the UML guest each is a ~8 us ptrace round trip): over udpm the
+//! input is one non-blocking `recvmmsg` on the process's own socket ([`rx`]), liblcm only
+//! publishes (one `sendmsg` per message, no receive thread), and the clock is read twice (wake-up
+//! and end of cycle). Everything LCM stays on this thread; the QP worker is the library's.
+//!
+//! controller_status carries the compute time's mean, max, p50 and p99 per window (1 us bins,
+//! from the wake-up to after the last publish) and the QP's status, solve time and iterations;
+//! the exit summary prints p50/p99/max over the whole run. Known limits: in lockstep a camera
+//! frame the plant publishes right after a status may reach the next cycle instead (it carries
+//! its capture time, so VSDC places it correctly, but runs over udpm are not bit-for-bit
+//! repeatable). The law is rebuilt (allocating) once per arming session, never inside one.
 
 mod config;
 mod edge;
