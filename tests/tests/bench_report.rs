@@ -460,3 +460,49 @@ fn a_log_without_tau_demand_falls_back_to_the_clamped_command_and_says_so() {
     assert!(r.markdown.contains("FALLBACK"), "{}", r.markdown);
     assert!(r.markdown.contains("older layout"), "{}", r.markdown);
 }
+
+/// After DISARM the plant is braked or falls: the error it then shows is not tracking, and
+/// neither convergence nor the steady figures may count it.
+#[test]
+fn tracking_ends_at_disarm() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("run.lcm");
+    let mut w = LogWriter::create(&p).unwrap();
+    let op = |command, seq| OperatorCommand {
+        utime: 0,
+        seq,
+        command,
+        source: "test".into(),
+    };
+    w.write_message(T0, ch::HIL_OPERATOR, &op(OperatorCommand::ARM, 1))
+        .unwrap();
+    for k in 0..2000i64 {
+        let t = k * 1000;
+        if t == 1_500_000 {
+            w.write_message(T0 + t, ch::HIL_OPERATOR, &op(OperatorCommand::DISARM, 2))
+                .unwrap();
+        }
+        // 0.1 m until 0.5 s, then 2 mm; after DISARM (1.5 s) the arm falls away: 0.3 m.
+        let e = match t {
+            0..500_000 => 0.1,
+            500_000..1_500_000 => 0.002,
+            _ => 0.3,
+        };
+        let r = KvsReference {
+            utime: t,
+            seq: k,
+            pose_error: [e, 0.0, 0.0, 0.0, 0.0, 0.0],
+            ..Default::default()
+        };
+        w.write_message(T0 + t, ch::HIL_KVS_REFERENCE, &r).unwrap();
+    }
+    w.flush().unwrap();
+    let m = report::compute(&RunLog::open(&p).unwrap(), &params());
+    let t = m.tracking.unwrap();
+    assert!(close(t.convergence_time_s.unwrap(), 0.5, 1e-9), "{t:?}");
+    assert!(close(t.steady_window_s[1], 1.5, 1e-9), "{t:?}");
+    assert!(
+        close(t.steady_max_position_m.unwrap(), 0.002, 1e-12),
+        "{t:?}"
+    );
+}

@@ -271,13 +271,13 @@ fn the_guest_stop_file_stops_the_run_as_ctrl_c_does() {
 
 /// Convergence time and steady RMS of a run, computed here straight from the log's raw events
 /// (not through `report::metrics`): position error norms of the references whose estimate of
-/// the same seq is valid, from the ARM command on; converged right after the last sample at or
-/// above `threshold`; RMS from then to the end.
+/// the same seq is valid, from the ARM to the DISARM command; converged right after the last
+/// sample at or above `threshold`; RMS from then to the DISARM.
 fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
     use lcmtypes::Message;
     use lcmtypes::hil::{KvsReference, TargetEstimate};
     let mut r = lcm::log::LogReader::open(log).unwrap();
-    let (mut t0, mut arm) = (None, None);
+    let (mut t0, mut arm, mut disarm) = (None, None, None);
     let mut valid = std::collections::HashSet::new();
     let mut refs = Vec::new();
     while let Some(ev) = r.read_event().unwrap() {
@@ -287,6 +287,9 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
                 let o = OperatorCommand::decode(&ev.data).unwrap();
                 if o.command == OperatorCommand::ARM && arm.is_none() {
                     arm = Some(t);
+                }
+                if o.command == OperatorCommand::DISARM && arm.is_some() && disarm.is_none() {
+                    disarm = Some(t);
                 }
             }
             ch::HIL_TARGET_ESTIMATE => {
@@ -306,7 +309,7 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
     let arm = arm.expect("no ARM in the log");
     let e: Vec<(f64, f64)> = refs
         .into_iter()
-        .filter(|(t, seq, _)| *t >= arm && valid.contains(seq))
+        .filter(|(t, seq, _)| *t >= arm && disarm.is_none_or(|d| *t < d) && valid.contains(seq))
         .map(|(t, _, n)| (t, n))
         .collect();
     let last_out = e

@@ -147,6 +147,8 @@ struct Recorder {
     overruns: i64,
     qp_fallbacks: i64,
     drives: Vec<DriveStatus>,
+    /// A DISARM came back on the bus (ours): everything published before it is recorded.
+    disarm_seen: bool,
 }
 
 fn status_code(s: ExitStatus) -> i32 {
@@ -312,6 +314,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         overruns: 0,
         qp_fallbacks: 0,
         drives: Vec::new(),
+        disarm_seen: false,
     }));
     let mut lcm =
         lcm::Lcm::open(&plan.lcm_url).map_err(|e| format!("opening {}: {e}", plan.lcm_url))?;
@@ -347,6 +350,13 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
                 ch::HIL_BRIDGE_STATUS => {
                     if let Ok(b) = BridgeStatus::decode(data) {
                         r.drives = b.drives;
+                    }
+                }
+                ch::HIL_OPERATOR => {
+                    if OperatorCommand::decode(data)
+                        .is_ok_and(|o| o.command == OperatorCommand::DISARM)
+                    {
+                        r.disarm_seen = true;
                     }
                 }
                 _ => {}
@@ -494,11 +504,25 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     })();
     progress.done();
     outcome.armed_s = armed.elapsed().as_secs_f64();
-    // Zero torque first, then stop; keep recording while the processes wind down.
-    let _ = operator(&mut lcm, OperatorCommand::DISARM);
+    // Zero torque first, then stop; keep recording while the processes wind down: until our
+    // own DISARM is back (a loaded machine delays the recorder by more than the wind-down; the
+    // report ends the run at the logged DISARM), at most 2 s, then 100 ms more.
+    let disarm = operator(&mut lcm, OperatorCommand::DISARM);
     let wind_down = Instant::now();
-    while wind_down.elapsed() < Duration::from_millis(100) {
+    let mut seen_at: Option<Instant> = None;
+    loop {
         let _ = pump(&mut lcm);
+        if seen_at.is_none() && lock().disarm_seen {
+            seen_at = Some(Instant::now());
+        }
+        let waited = wind_down.elapsed();
+        let done = match seen_at {
+            Some(t) => t.elapsed() >= Duration::from_millis(100),
+            None => disarm.is_err() || waited >= Duration::from_secs(2),
+        };
+        if done {
+            break;
+        }
     }
     let mut r = lock();
     outcome.events_logged = r.events;

@@ -217,4 +217,14 @@ impl RunLog {
             .find(|(_, m)| m.command == OperatorCommand::ARM)
             .map(|(t, _)| *t)
     }
+
+    /// Time of the first DISARM at or after the first ARM (or anywhere without an ARM) [s].
+    /// After it the plant is braked or falls, which is not tracking.
+    pub fn disarmed_at(&self) -> Option<f64> {
+        let armed = self.armed_at();
+        self.operator
+            .iter()
+            .find(|(t, m)| m.command == OperatorCommand::DISARM && armed.is_none_or(|a| *t >= a))
+            .map(|(t, _)| *t)
+    }
 }

@@ -17,7 +17,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use lcmtypes::hil::{ControllerStatus, JointCommand, KvsReference, OperatorCommand};
+use lcmtypes::hil::{ControllerStatus, JointCommand, KvsReference};
 use serde::{Deserialize, Serialize};
 
 use super::log::{ChannelCounts, RunLog};
@@ -47,12 +47,13 @@ impl Default for MetricParams {
 pub struct TrackingMetrics {
     /// Start of the convergence clock: the first ARM command, else the first reference [s].
     pub start_s: f64,
-    /// Position error norm at `start_s` [m].
+    /// Position error norm of the first tracked reference at or after `start_s` [m].
     pub initial_position_error_m: f64,
     /// Time from `start_s` until the error stays below the threshold; `None`: never did.
     pub convergence_time_s: Option<f64>,
     /// Samples the steady-state figures cover: from convergence to the end, or the last
-    /// quarter of the run when it did not converge [s].
+    /// quarter of the run when it did not converge [s]. The run ends at the first DISARM
+    /// (then the log's end): the wind-down after it is not tracking.
     pub steady_window_s: [f64; 2],
     /// `None` when no reference falls in the window.
     pub steady_rms_position_m: Option<f64>,
@@ -219,9 +220,12 @@ pub fn tracking_error(log: &RunLog) -> Vec<(f64, f64, f64)> {
 fn tracking(log: &RunLog, p: &MetricParams) -> Option<TrackingMetrics> {
     let err = tracking_error(log);
     let first = err.first()?;
-    let end = log.t_end;
     let start_s = log.armed_at().unwrap_or(first.0);
-    let after: Vec<_> = err.iter().filter(|e| e.0 >= start_s).copied().collect();
+    // Up to (not including) the DISARM, else to the last event.
+    let disarm = log.disarmed_at();
+    let end = disarm.unwrap_or(log.t_end);
+    let in_run = |t: f64| t >= start_s && disarm.map_or(t <= end, |d| t < d);
+    let after: Vec<_> = err.iter().filter(|e| in_run(e.0)).copied().collect();
     let initial = after.first().map_or(first.1, |e| e.1);
     // The last sample at or above the threshold; converged right after it.
     let convergence_time_s = match after.iter().rposition(|e| e.1 >= p.convergence_threshold_m) {
@@ -240,7 +244,7 @@ fn tracking(log: &RunLog, p: &MetricParams) -> Option<TrackingMetrics> {
     let steady_max_position_m = steady.iter().map(|e| e.1).reduce(f64::max);
     let approach_angle_deg = tracked_references(log)
         .into_iter()
-        .filter(|(t, _)| *t >= start_s)
+        .filter(|(t, _)| in_run(*t))
         .find(|(_, r)| norm3(&r.pose_error[..3]) < p.approach_radius_m)
         .and_then(|(_, r)| {
             let n = norm3(&r.pose_error[..3]);
@@ -305,12 +309,8 @@ fn excess(tau: f64, limit: f64) -> f64 {
 /// The torque samples the excess is computed from, (t, tau per joint), and their source.
 pub fn torque_samples(log: &RunLog) -> (TorqueSource, Vec<(f64, &[f64])>) {
     let armed = log.armed_at();
-    let disarmed = log
-        .operator
-        .iter()
-        .find(|(t, m)| m.command == OperatorCommand::DISARM && armed.is_some_and(|a| *t >= a))
-        .map(|(t, _)| *t);
-    let in_armed = |t: f64| armed.is_none_or(|a| t >= a) && disarmed.is_none_or(|d| t <= d);
+    let disarmed = log.disarmed_at();
+    let in_armed = |t: f64| armed.is_none_or(|a| t >= a) && disarmed.is_none_or(|d| t < d);
     let demand: Vec<(f64, &[f64])> = log
         .reference
         .iter()
