@@ -55,6 +55,10 @@ struct Args {
     /// Real-time mode: SCHED_FIFO at this priority (1-99) and mlockall; logged when refused.
     #[arg(long)]
     rt_priority: Option<i32>,
+    /// Read the input through liblcm subscriptions (its receive thread) even over udpm://,
+    /// instead of the process's own socket on the group; for comparison and as a fallback.
+    #[arg(long)]
+    liblcm_input: bool,
 }
 
 /// SCHED_FIFO and mlockall for this thread; each refusal is reported, not fatal.
@@ -144,7 +148,7 @@ fn run() -> anyhow::Result<()> {
     let cfg = config::load(&args.config)?;
     // udpm: input on our own socket (one recvmmsg per cycle, no liblcm receive thread); liblcm
     // only publishes. Other providers (memq://): liblcm subscriptions.
-    let udpm = match rx::endpoint(&args.lcm_url) {
+    let udpm = match rx::endpoint(&args.lcm_url).filter(|_| !args.liblcm_input) {
         Some(ep) => {
             let (group, port) = ep.map_err(|e| anyhow::anyhow!(e))?;
             Some(rx::UdpmRx::open(group, port).with_context(|| args.lcm_url.clone())?)
