@@ -1,7 +1,10 @@
 //! Build+solve time of the constrained optimal KVS QP (eq 10-13) for N = 33.
 //!
 //! Before the criterion groups it prints the distribution (p50/p90/p99/max) over 2000 solves
-//! with varying targets and initial states, since the goal is stated as median and p99.
+//! with varying targets and initial states, since the goal is stated as median and p99: once for
+//! the default configuration and once for the Fig 12 setting (M-16iB motor-side numbers).
+//! `QP_SOLVES=200 QP_ONLY=1` runs only that many solves per distribution and skips criterion,
+//! for instruction counts under `valgrind --tool=callgrind`, which do not swing with the load.
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -9,6 +12,39 @@ use std::time::Instant;
 use controller::kvs::optimal::{OptimalKvsConfig, OptimalKvsQp, PlanStatus, QpPlan, QpProblem};
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Matrix3, Vector3};
+
+/// The Fig 12 setting: M-16iB J1-J3 on the motor side (M ~ 1e-3 kg m^2, G up to 0.9 Nm), the
+/// drives' 418.9 rad/s, 4/4/2 Nm with 15 % kept for the feedback terms; every third period the
+/// plan starts 5 motor rad off the target (torque-limited), the others 0.2 rad off.
+fn fig12_config() -> OptimalKvsConfig {
+    OptimalKvsConfig {
+        v_max: [418.9; 3],
+        tau_reserve: 0.15,
+        ..OptimalKvsConfig::default()
+    }
+}
+
+fn fig12_problem(cfg: &OptimalKvsConfig, k: usize) -> QpProblem {
+    let ph = k as f64 * 0.21;
+    let mut pr = QpProblem {
+        id: k as u64,
+        n: cfg.horizon,
+        q0: Vector3::new(20.0 * ph.sin(), -30.0, 15.0 * ph.cos()),
+        qd0: Vector3::new(60.0 * ph.cos(), 10.0 * ph.sin(), -20.0),
+        m: Matrix3::new(8.2e-4, 0.0, 0.0, 0.0, 1.02e-3, 1.5e-4, 0.0, 1.5e-4, 6.9e-4),
+        c: Matrix3::new(2e-6, 1e-6, 0.0, -1e-6, 2e-6, 1e-6, 0.0, -1e-6, 1e-6),
+        g: Vector3::new(0.0, 0.5 + 0.3 * ph.sin(), 0.86),
+        ..QpProblem::default()
+    };
+    let off = if k % 3 == 0 { 5.0 } else { 0.2 };
+    for i in 0..cfg.horizon {
+        let t = (i + 1) as f64 * cfg.dt;
+        let q = pr.q0 + pr.qd0 * t;
+        pr.q_tgt[i] = q + Vector3::new(off, -off, 0.5 * off);
+        pr.qd_tgt[i] = pr.qd0;
+    }
+    pr
+}
 
 fn problem(cfg: &OptimalKvsConfig, k: usize) -> QpProblem {
     // A target swinging in joint space, the robot somewhere behind it: some periods have active
@@ -48,14 +84,24 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
-fn distribution(cfg: &OptimalKvsConfig) {
-    let mut qp = OptimalKvsQp::new(cfg.clone()).unwrap();
+fn distribution(
+    name: &str,
+    cfg: &OptimalKvsConfig,
+    problem: impl Fn(&OptimalKvsConfig, usize) -> QpProblem,
+) {
+    // No wall-time limit: a loaded machine must not turn slow solves into failures here.
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
     let mut plan = QpPlan::default();
     let mut times = Vec::with_capacity(2000);
     let mut cpu = Vec::with_capacity(2000);
     let mut iters = Vec::with_capacity(2000);
     let mut not_solved = 0;
-    for k in 0..2000 {
+    let mut lean = 0;
+    let count: usize = std::env::var("QP_SOLVES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000);
+    for k in 0..count {
         let pr = problem(cfg, k);
         let c0 = thread_cpu();
         let t0 = Instant::now();
@@ -66,13 +112,17 @@ fn distribution(cfg: &OptimalKvsConfig) {
         if plan.status != PlanStatus::Solved {
             not_solved += 1;
         }
+        if !plan.velocity_rows {
+            lean += 1;
+        }
     }
     times.sort_by(f64::total_cmp);
     cpu.sort_by(f64::total_cmp);
     iters.sort();
     println!(
-        "QP N={} update+solve over 2000 solves [ms]: wall p50 {:.3} p90 {:.3} p99 {:.3} max {:.3}; \
-         thread CPU p50 {:.3} p99 {:.3}; iterations p50 {} max {}; not solved {}",
+        "QP {name} N={} update+solve over {count} solves [ms]: wall p50 {:.3} p90 {:.3} p99 {:.3} \
+         max {:.3}; thread CPU p50 {:.3} p99 {:.3}; iterations p50 {} max {}; not solved {}; \
+         velocity rows dropped {lean}",
         cfg.horizon,
         percentile(&times, 0.5),
         percentile(&times, 0.9),
@@ -88,7 +138,12 @@ fn distribution(cfg: &OptimalKvsConfig) {
 
 fn bench(c: &mut Criterion) {
     let cfg = OptimalKvsConfig::default();
-    distribution(&cfg);
+    distribution("default config", &cfg, problem);
+    let fig12 = fig12_config();
+    distribution("fig12 setting", &fig12, fig12_problem);
+    if std::env::var("QP_ONLY").is_ok() {
+        std::process::exit(0);
+    }
     let mut qp = OptimalKvsQp::new(cfg.clone()).unwrap();
     let mut plan = QpPlan::default();
     let probs: Vec<QpProblem> = (0..64).map(|k| problem(&cfg, k)).collect();
@@ -97,6 +152,15 @@ fn bench(c: &mut Criterion) {
         b.iter(|| {
             k = (k + 1) % probs.len();
             qp.solve(black_box(&probs[k]), &mut plan);
+            black_box(plan.qdd[0]);
+        })
+    });
+    let mut qp12 = OptimalKvsQp::new(fig12.clone()).unwrap();
+    let probs12: Vec<QpProblem> = (0..64).map(|k| fig12_problem(&fig12, k)).collect();
+    c.bench_function("qp_n33_fig12_update_and_solve", |b| {
+        b.iter(|| {
+            k = (k + 1) % probs12.len();
+            qp12.solve(black_box(&probs12[k]), &mut plan);
             black_box(plan.qdd[0]);
         })
     });

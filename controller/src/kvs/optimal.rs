@@ -19,6 +19,12 @@
 //! built once; each solve only overwrites numeric values (`update_A/q/b`), so clarabel reuses its
 //! symbolic factorisation. The torque row of step j uses the velocity at the start of step j.
 //!
+//! The 6N velocity-limit rows are dropped when they provably cannot bind (the torque rows bound
+//! the acceleration, hence the velocity reachable within the horizon; see
+//! `velocity_rows_redundant`): a second structure without them, with its own solver, takes
+//! those problems. With the drives' 418.9 rad/s (Fig 12) that is every problem; it saves ~18 %
+//! of the work per solve.
+//!
 //! [`OptimalKvs`] is the 1 kHz side: it hands problems to a worker thread over a crossbeam
 //! channel (never waiting), applies the returned batch plan with the state feedback of eq 13, and
 //! falls back explicitly, counting each case, when a plan fails, is infeasible or late.
@@ -93,7 +99,7 @@ impl Default for OptimalKvsConfig {
             fallback_gain: [2.0; 3],
             solver_time_limit: 0.02,
             solver_max_iter: 50,
-            solver_tolerance: 1e-8,
+            solver_tolerance: 1e-6,
         }
     }
 }
@@ -218,6 +224,8 @@ pub struct QpPlan {
     /// it is diagnostics only and never feeds the control law).
     pub solve_time: f64,
     pub iterations: u32,
+    /// The velocity-limit rows were in the QP (false: provably inactive, dropped).
+    pub velocity_rows: bool,
 }
 
 impl Default for QpPlan {
@@ -231,6 +239,7 @@ impl Default for QpPlan {
             qdd: [Vector3::zeros(); MAX_HORIZON],
             solve_time: 0.0,
             iterations: 0,
+            velocity_rows: true,
         }
     }
 }
@@ -240,47 +249,38 @@ pub struct OptimalKvsQp {
     cfg: OptimalKvsConfig,
     n: usize,
     p: CscMatrix<f64>,
-    a: CscMatrix<f64>,
     qv: Vec<f64>,
-    b: Vec<f64>,
-    cones: Vec<SupportedConeT<f64>>,
-    solver: Option<DefaultSolver<f64>>,
+    /// With the velocity-limit rows, and without them for problems where they cannot bind.
+    full: QpForm,
+    lean: QpForm,
     /// Apply `cfg.solver_time_limit` (worker). Off for inline/lockstep solves, whose result
     /// must not depend on how loaded the machine is.
     time_limited: bool,
 }
 
-// Variable layout per stage j in 0..N: [q_{j+1} (3), qd_{j+1} (3)] at 6 j. The acceleration is
-// not a variable: qdd_d(j) = (qd_{j+1} - qd_j) / T, which with the trapezoid position update
-// q_{j+1} = q_j + T (qd_j + qd_{j+1}) / 2 is exactly the double integrator of eq 11.
-const STAGE: usize = 6;
+/// Constraint rows of one formulation and the clarabel solver that owns its factorisation.
+struct QpForm {
+    /// The 6N velocity-limit rows are present.
+    vel: bool,
+    a: CscMatrix<f64>,
+    b: Vec<f64>,
+    cones: Vec<SupportedConeT<f64>>,
+    solver: Option<DefaultSolver<f64>>,
+}
 
-impl OptimalKvsQp {
-    /// Allocate the structure for `cfg.horizon`; the solver itself is created on the first
-    /// solve so its equilibration sees real values of M and C.
-    pub fn new(cfg: OptimalKvsConfig) -> Result<Self, ConfigError> {
-        cfg.validate()?;
-        let n = cfg.horizon;
+impl QpForm {
+    fn new(n: usize, t: f64, vel: bool) -> Self {
         let nvar = STAGE * n;
-        let nrow = 15 * n;
-        // P: diagonal weights S = diag(I, mu I), (1 + lambda) S on the terminal state.
-        let mut pdiag = vec![0.0; nvar];
-        for j in 0..n {
-            let w = if j + 1 == n { 1.0 + cfg.lambda } else { 1.0 };
-            for a in 0..3 {
-                pdiag[STAGE * j + a] = w;
-                pdiag[STAGE * j + 3 + a] = w * cfg.mu;
-            }
-        }
-        let p = CscMatrix::new(nvar, nvar, (0..=nvar).collect(), (0..nvar).collect(), pdiag);
+        let nineq = if vel { 12 * n } else { 6 * n };
         let mut colptr = Vec::with_capacity(nvar + 1);
         let mut rowval = Vec::new();
         let mut nzval = Vec::new();
         colptr.push(0);
         let mut col = 0usize;
-        Self::emit(
+        OptimalKvsQp::emit(
             n,
-            cfg.dt,
+            vel,
+            t,
             &Matrix3::identity(),
             &Matrix3::zeros(),
             |c, r, v| {
@@ -295,19 +295,49 @@ impl OptimalKvsQp {
         while colptr.len() < nvar + 1 {
             colptr.push(rowval.len());
         }
-        let a = CscMatrix::new(nrow, nvar, colptr, rowval, nzval);
+        let a = CscMatrix::new(3 * n + nineq, nvar, colptr, rowval, nzval);
         debug_assert!(a.check_format().is_ok());
+        Self {
+            vel,
+            b: vec![0.0; a.m],
+            a,
+            cones: vec![
+                SupportedConeT::ZeroConeT(3 * n),
+                SupportedConeT::NonnegativeConeT(nineq),
+            ],
+            solver: None,
+        }
+    }
+}
+
+// Variable layout per stage j in 0..N: [q_{j+1} (3), qd_{j+1} (3)] at 6 j. The acceleration is
+// not a variable: qdd_d(j) = (qd_{j+1} - qd_j) / T, which with the trapezoid position update
+// q_{j+1} = q_j + T (qd_j + qd_{j+1}) / 2 is exactly the double integrator of eq 11.
+const STAGE: usize = 6;
+
+impl OptimalKvsQp {
+    /// Allocate the structure for `cfg.horizon`; the solver itself is created on the first
+    /// solve so its equilibration sees real values of M and C.
+    pub fn new(cfg: OptimalKvsConfig) -> Result<Self, ConfigError> {
+        cfg.validate()?;
+        let n = cfg.horizon;
+        let nvar = STAGE * n;
+        // P: diagonal weights S = diag(I, mu I), (1 + lambda) S on the terminal state.
+        let mut pdiag = vec![0.0; nvar];
+        for j in 0..n {
+            let w = if j + 1 == n { 1.0 + cfg.lambda } else { 1.0 };
+            for a in 0..3 {
+                pdiag[STAGE * j + a] = w;
+                pdiag[STAGE * j + 3 + a] = w * cfg.mu;
+            }
+        }
+        let p = CscMatrix::new(nvar, nvar, (0..=nvar).collect(), (0..nvar).collect(), pdiag);
         Ok(Self {
             n,
             p,
-            a,
             qv: vec![0.0; nvar],
-            b: vec![0.0; nrow],
-            cones: vec![
-                SupportedConeT::ZeroConeT(3 * n),
-                SupportedConeT::NonnegativeConeT(12 * n),
-            ],
-            solver: None,
+            full: QpForm::new(n, cfg.dt, true),
+            lean: QpForm::new(n, cfg.dt, false),
             time_limited: true,
             cfg,
         })
@@ -332,13 +362,14 @@ impl OptimalKvsQp {
     /// mirrored lower bound).
     fn emit(
         n: usize,
+        vel: bool,
         t: f64,
         m: &Matrix3<f64>,
         c: &Matrix3<f64>,
         mut sink: impl FnMut(usize, usize, f64),
     ) {
         let vel0 = 3 * n;
-        let tau0 = 9 * n;
+        let tau0 = if vel { 9 * n } else { 3 * n };
         let m_t = m / t;
         let c_m = c - m_t;
         for j in 0..n {
@@ -356,8 +387,10 @@ impl OptimalKvsQp {
                 if j + 1 < n {
                     sink(col, 3 * (j + 1) + b, -0.5 * t);
                 }
-                sink(col, vel0 + 6 * j + b, 1.0);
-                sink(col, vel0 + 6 * j + 3 + b, -1.0);
+                if vel {
+                    sink(col, vel0 + 6 * j + b, 1.0);
+                    sink(col, vel0 + 6 * j + 3 + b, -1.0);
+                }
                 for a in 0..3 {
                     sink(col, tau0 + 6 * j + a, m_t[(a, b)]);
                 }
@@ -376,7 +409,34 @@ impl OptimalKvsQp {
         }
     }
 
-    fn fill_vectors(&mut self, pr: &QpProblem) {
+    /// True when no velocity row can bind over the horizon, so the lean form gives the same
+    /// solution. Every feasible plan obeys the torque rows, so
+    /// |qdd|_inf <= |M^-1|_inf (|tau|_inf + |G|_inf + |C|_inf |qd|_inf); with V the largest
+    /// |qd|_inf over the horizon, V <= |qd0|_inf + N T (k1 + k2 V), which bounds V when
+    /// N T k2 < 1. The rows are dropped if that bound is below every v_max.
+    fn velocity_rows_redundant(&self, pr: &QpProblem) -> bool {
+        self.velocity_bound(pr)
+            .is_some_and(|v_bound| self.cfg.v_max.iter().all(|v| v_bound < *v))
+    }
+
+    /// The bound V of `velocity_rows_redundant`, or None when the argument gives none.
+    fn velocity_bound(&self, pr: &QpProblem) -> Option<f64> {
+        let m_inv = pr.m.try_inverse()?;
+        let norm = |m: &Matrix3<f64>| {
+            (0..3)
+                .map(|r| (0..3).map(|c| m[(r, c)].abs()).sum::<f64>())
+                .fold(0.0, f64::max)
+        };
+        let tau = self.cfg.tau_max.iter().fold(0.0f64, |a, v| a.max(*v));
+        let horizon_t = self.n as f64 * self.cfg.dt;
+        let k1 = norm(&m_inv) * (tau + pr.g.amax());
+        let k2 = norm(&m_inv) * norm(&pr.c);
+        let shrink = 1.0 - horizon_t * k2;
+        let v_bound = (pr.qd0.amax() + horizon_t * k1) / shrink;
+        (shrink > 0.0 && v_bound.is_finite()).then_some(v_bound)
+    }
+
+    fn fill_vectors(&mut self, pr: &QpProblem, lean: bool) {
         let n = self.n;
         let t = self.cfg.dt;
         let lambda = self.cfg.lambda;
@@ -388,27 +448,32 @@ impl OptimalKvsQp {
                 self.qv[STAGE * j + 3 + a] = -w * mu * pr.qd_tgt[j][a];
             }
         }
-        self.b.iter_mut().for_each(|v| *v = 0.0);
+        let cfg = &self.cfg;
+        let form = if lean { &mut self.lean } else { &mut self.full };
+        form.b.iter_mut().for_each(|v| *v = 0.0);
         for a in 0..3 {
-            self.b[a] = pr.q0[a] + 0.5 * t * pr.qd0[a];
+            form.b[a] = pr.q0[a] + 0.5 * t * pr.qd0[a];
         }
         let vel0 = 3 * n;
-        let tau0 = 9 * n;
+        let vel = form.vel;
+        let tau0 = if vel { 9 * n } else { 3 * n };
         let first = (pr.c - pr.m / t) * pr.qd0;
-        let keep = 1.0 - self.cfg.tau_reserve;
+        let keep = 1.0 - cfg.tau_reserve;
         for j in 0..n {
             for a in 0..3 {
-                self.b[vel0 + 6 * j + a] = self.cfg.v_max[a];
-                self.b[vel0 + 6 * j + 3 + a] = self.cfg.v_max[a];
+                if vel {
+                    form.b[vel0 + 6 * j + a] = cfg.v_max[a];
+                    form.b[vel0 + 6 * j + 3 + a] = cfg.v_max[a];
+                }
                 let extra = if j == 0 { first[a] } else { 0.0 };
-                let tau = keep * self.cfg.tau_max[a];
-                self.b[tau0 + 6 * j + a] = tau - pr.g[a] - extra;
-                self.b[tau0 + 6 * j + 3 + a] = tau + pr.g[a] + extra;
+                let tau = keep * cfg.tau_max[a];
+                form.b[tau0 + 6 * j + a] = tau - pr.g[a] - extra;
+                form.b[tau0 + 6 * j + 3 + a] = tau + pr.g[a] + extra;
             }
         }
         let mut k = 0;
-        let nz = &mut self.a.nzval;
-        Self::emit(n, t, &pr.m, &pr.c, |_, _, v| {
+        let nz = &mut form.a.nzval;
+        Self::emit(n, vel, t, &pr.m, &pr.c, |_, _, v| {
             nz[k] = v;
             k += 1;
         });
@@ -425,16 +490,19 @@ impl OptimalKvsQp {
             } else {
                 f64::INFINITY
             },
-            // Measured on this machine (benches/qp.rs, thread CPU time): equilibration off and
-            // iterative refinement to 1e-9 cut the median from 3.2 ms to 2.0 ms with the same
-            // iteration count; the problem is already well scaled (unit weights, M / T ~ 10).
+            // Measured on this machine (benches/qp.rs; instruction counts under callgrind, since
+            // wall and CPU time swing 2x with the other builds): equilibration off (the problem
+            // is already well scaled: unit weights, M / T ~ 1-10); iterative refinement off:
+            // with the 1e-8 static regularisation one factorisation is accurate far beyond what
+            // the plan needs, and the refinement step cost a third of the work (3.33 -> 2.17 G
+            // instructions per 200 solves); tolerance 1e-6 instead of 1e-8 saves one iteration
+            // (10 -> 9 median). The plan is used to ~1e-4 relative (torque rows, reference).
             max_threads: 1,
             tol_gap_abs: self.cfg.solver_tolerance,
             tol_gap_rel: self.cfg.solver_tolerance,
             tol_feas: self.cfg.solver_tolerance,
             equilibrate_enable: false,
-            iterative_refinement_reltol: 1e-9,
-            iterative_refinement_abstol: 1e-10,
+            iterative_refinement_enable: false,
             ..DefaultSettings::default()
         }
     }
@@ -462,12 +530,16 @@ impl OptimalKvsQp {
             out.solve_time = start.elapsed().as_secs_f64();
             return;
         }
-        self.fill_vectors(pr);
-        let solver = match &mut self.solver {
+        let lean = self.velocity_rows_redundant(pr);
+        self.fill_vectors(pr, lean);
+        let settings = self.settings();
+        let form = if lean { &mut self.lean } else { &mut self.full };
+        out.velocity_rows = form.vel;
+        let solver = match &mut form.solver {
             Some(s) => {
-                let ok = s.update_A(&self.a.nzval).is_ok()
+                let ok = s.update_A(&form.a.nzval).is_ok()
                     && s.update_q(&self.qv).is_ok()
-                    && s.update_b(&self.b).is_ok();
+                    && s.update_b(&form.b).is_ok();
                 if !ok {
                     out.status = PlanStatus::Failed;
                     out.solve_time = start.elapsed().as_secs_f64();
@@ -476,10 +548,9 @@ impl OptimalKvsQp {
                 s
             }
             None => {
-                let settings = self.settings();
-                match DefaultSolver::new(&self.p, &self.qv, &self.a, &self.b, &self.cones, settings)
+                match DefaultSolver::new(&self.p, &self.qv, &form.a, &form.b, &form.cones, settings)
                 {
-                    Ok(s) => self.solver.insert(s),
+                    Ok(s) => form.solver.insert(s),
                     Err(_) => {
                         out.status = PlanStatus::Failed;
                         out.solve_time = start.elapsed().as_secs_f64();

@@ -124,6 +124,44 @@ fn torque_and_velocity_limits_hold_when_the_target_is_far() {
     }
     // The limits are active: an unconstrained move to 2 rad in 33 ms needs far more torque.
     assert!(max_ratio > 0.999, "torque limit not reached: {max_ratio}");
+    assert!(plan.velocity_rows, "3 rad/s can bind, the rows must stay");
+}
+
+#[test]
+fn dropping_unbindable_velocity_rows_keeps_the_solution() {
+    let far = OptimalKvsConfig {
+        v_max: [1e4; 3],
+        ..OptimalKvsConfig::default()
+    };
+    let pr = problem(
+        &far,
+        Vector3::new(2.0, -1.5, 1.0),
+        Vector3::new(0.5, 0.0, 0.0),
+    );
+    let mut qp = OptimalKvsQp::with_time_limit(far.clone(), false).unwrap();
+    let bound = qp.velocity_bound(&pr).unwrap();
+    let mut lean = QpPlan::default();
+    qp.solve(&pr, &mut lean);
+    assert_eq!(lean.status, PlanStatus::Solved);
+    assert!(!lean.velocity_rows);
+    // Limits just under the bound keep the rows, but no feasible plan can reach them.
+    let near = OptimalKvsConfig {
+        v_max: [0.999 * bound; 3],
+        ..far
+    };
+    let mut qp = OptimalKvsQp::with_time_limit(near, false).unwrap();
+    let mut full = QpPlan::default();
+    qp.solve(&pr, &mut full);
+    assert_eq!(full.status, PlanStatus::Solved);
+    assert!(full.velocity_rows);
+    let scale = (0..far.horizon).fold(0.0f64, |m, j| m.max(full.qdd[j].amax()));
+    for j in 0..far.horizon {
+        // Same optimum to the solver tolerance (1e-6; qdd is a velocity difference / T, so
+        // it carries it amplified: measured 2e-4 of the largest acceleration).
+        let d = (lean.qdd[j] - full.qdd[j]).amax();
+        assert!(d < 1e-3 * scale, "step {j}: {d} of {scale}");
+        assert!(full.qd[j].amax() < bound);
+    }
 }
 
 #[test]
