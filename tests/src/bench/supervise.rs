@@ -352,12 +352,11 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
                         r.drives = b.drives;
                     }
                 }
-                ch::HIL_OPERATOR => {
+                ch::HIL_OPERATOR
                     if OperatorCommand::decode(data)
-                        .is_ok_and(|o| o.command == OperatorCommand::DISARM)
-                    {
-                        r.disarm_seen = true;
-                    }
+                        .is_ok_and(|o| o.command == OperatorCommand::DISARM) =>
+                {
+                    r.disarm_seen = true;
                 }
                 _ => {}
             }
