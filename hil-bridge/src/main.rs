@@ -533,6 +533,10 @@ struct Stats {
     rtt: Hist,
     statuses: u64,
     fresh: u64,
+    /// The same two counts over the statuses of an armed session only (the controlled run,
+    /// without boot and arming).
+    statuses_armed: u64,
+    fresh_armed: u64,
     reports: u64,
     /// Sum of each bus's measured load over the status windows.
     load_sum: Vec<f64>,
@@ -579,6 +583,13 @@ impl std::fmt::Display for Stats {
             self.statuses,
             self.fresh as f64 / self.statuses.max(1) as f64
         )?;
+        writeln!(
+            f,
+            "fresh_armed       {} of {} statuses ({:.4})",
+            self.fresh_armed,
+            self.statuses_armed,
+            self.fresh_armed as f64 / self.statuses_armed.max(1) as f64
+        )?;
         for (name, worst, measured) in &self.loads {
             writeln!(
                 f,
@@ -599,7 +610,7 @@ impl std::fmt::Display for Stats {
         if let Some((lines, lost, bytes)) = self.candump {
             writeln!(
                 f,
-                "candump           lines {lines} lost {lost} bytes {bytes}"
+                "candump           lines={lines} lost={lost} bytes={bytes}"
             )?;
         }
         Ok(())
@@ -719,7 +730,12 @@ impl Cycle {
         let mut done = false;
         if let Some(s) = bridge.poll_joint_status() {
             self.stats.statuses += 1;
-            if s.fresh.iter().all(|&f| f) {
+            let fresh = s.fresh.iter().all(|&f| f);
+            if s.session_id != 0 {
+                self.stats.statuses_armed += 1;
+                self.stats.fresh_armed += fresh as u64;
+            }
+            if fresh {
                 self.stats.fresh += 1;
                 self.stats.rtt.add(s.at.micros_since(s.sync_at));
             }
@@ -861,6 +877,8 @@ fn cycle_thread(
             rtt: Hist::new(),
             statuses: 0,
             fresh: 0,
+            statuses_armed: 0,
+            fresh_armed: 0,
             reports: 0,
             load_sum: vec![0.0; nb],
             loads: Vec::with_capacity(nb),

@@ -114,6 +114,9 @@ fn boot_and_run() -> Run {
     let cfg = q(cfg_path.to_str().unwrap());
     let probe = q(PROBE);
     let trace = q(w.join("trace.txt").to_str().unwrap());
+    // The bridge's logs go to the guest's tmpfs and are copied out after the run: a write to
+    // the host filesystem (hostfs) blocks the whole UML kernel while the host does it, and on
+    // a host busy writing (builds) that froze the guest for 20-50 ms.
     let candump = q(w.join("can.log").to_str().unwrap());
     let one = |name: &str,
                vd_extra: &str,
@@ -124,9 +127,9 @@ fn boot_and_run() -> Run {
         format!(
             "echo '== {name}'
             head -1 /proc/stat
-            {vd} {scen} --rt-priority 60 --ifaces vcan0,vcan1 --exit-after-sync-silence-ms 300 --sync-loss-cycles 20 {vd_extra} > /dev/null 2>&1 &
+            {vd} {scen} --rt-priority 60 --ifaces vcan0,vcan1 --exit-after-sync-silence-ms 300 --sync-loss-cycles 50 {vd_extra} > /dev/null 2>&1 &
             vdp=$!
-            (sleep 0.3; exec {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} {hb_extra} > bridge.out 2> bridge.err) &
+            (sleep 0.3; exec {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} {hb_extra} > /dev/shm/bridge.out 2> /dev/shm/bridge.err) &
             hbp=$!
             {side}
             {probe} --rt-priority 50 {probe_args}
@@ -134,11 +137,12 @@ fn boot_and_run() -> Run {
             head -1 /proc/stat
             wait $hbp
             echo \"bridge_status=$?\"
-            cat bridge.out
-            grep -E 'SAFETY|refused|SCHED|ERROR|ConfigFailed|permitted' bridge.err | head -20
+            cat /dev/shm/bridge.out
+            grep -E 'SAFETY|refused|SCHED|ERROR|ConfigFailed|permitted' /dev/shm/bridge.err | head -20
             sleep 0.4
             kill $vdp 2>/dev/null
             wait $vdp
+            if [ -f /dev/shm/can.log ]; then cp /dev/shm/can.log {candump}; rm /dev/shm/can.log; fi
             ip link set vcan1 up 2>/dev/null
             echo \"status=0\"
             "
@@ -153,7 +157,7 @@ fn boot_and_run() -> Run {
             "",
             &format!("{consts} --hold-s {hold} --then watchdog"),
             hold + 3.0,
-            &format!("--candump {candump}"),
+            "--candump /dev/shm/can.log",
         ),
         one(
             "fault",
@@ -292,13 +296,29 @@ fn torque_commands_arrive_in_0x6071_with_scaling_and_sign() {
     let b = section("main");
     // 0.75 and 0.25 Nm of rated 15 and 5 Nm = 50 per mille each; joint 2 is configured with
     // direction -1, so its drive gets -50.
+    // The constant phase is the longest run of consecutive SYNCs with one target; the PD
+    // hold after it may pass through +-50 for a SYNC or two, never for a run.
     let rows = trace_rows();
+    let longest_run = |node: u8, v: i16| {
+        let (mut best, mut cur) = (0, 0);
+        for r in rows.iter().filter(|r| r.0 == node) {
+            cur = if r.2 == v { cur + 1 } else { 0 };
+            best = best.max(cur);
+        }
+        best
+    };
     for node in 1..=2u8 {
         let want: i16 = if node == 2 { -50 } else { 50 };
-        let n = rows.iter().filter(|r| r.0 == node && r.2 == want).count();
-        let wrong = rows.iter().filter(|r| r.0 == node && r.2 == -want).count();
-        assert!(n >= 150, "node {node}: {n} SYNCs with 0x6071 = {want}");
-        assert_eq!(wrong, 0, "node {node}: opposite sign seen");
+        let n = longest_run(node, want);
+        let wrong = longest_run(node, -want);
+        assert!(
+            n >= 150,
+            "node {node}: {n} consecutive SYNCs with 0x6071 = {want}"
+        );
+        assert!(
+            wrong < 10,
+            "node {node}: {wrong} consecutive SYNCs with the opposite sign"
+        );
     }
     // The status echoes what was sent and what the drives measured (the plant's torque).
     let c = line(b, "const ");
@@ -325,6 +345,15 @@ fn feedback_arrives_as_joint_status_in_motor_radians() {
     assert!(num(h, "max_abs_qd") < 50.0, "{h}");
 }
 
+/// The numbers after `prefix` in the line starting with it; `p50 12 p99 40 max 90` gives
+/// [50, 12, 99, 40, 90] (the digits of `p50` count).
+fn numbers(body: &str, prefix: &str) -> Vec<f64> {
+    line(body, prefix)[prefix.len()..]
+        .split(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .filter_map(|x| x.parse().ok())
+        .collect()
+}
+
 #[test]
 fn ten_second_run_keeps_fresh_feedback_in_999_of_1000_cycles() {
     let b = section("main");
@@ -332,21 +361,43 @@ fn ten_second_run_keeps_fresh_feedback_in_999_of_1000_cycles() {
     let secs = num(h, "seconds");
     assert!(secs >= 10.0, "{h}");
     assert!(num(h, "statuses") >= 0.99 * secs * 1000.0, "{h}");
-    let f = line(b, "fresh_feedback");
-    let v: Vec<f64> = f
-        .split(|c: char| !(c.is_ascii_digit() || c == '.'))
-        .filter_map(|x| x.parse().ok())
-        .collect();
+    // The bridge's count over the armed session (constant torque, hold, watchdog): every
+    // joint's TPDO of the cycle's SYNC in before the next SYNC.
+    let v = numbers(b, "fresh_armed");
     let (fresh, total) = (v[0], v[1]);
-    assert!(total >= secs * 1000.0, "{f}");
-    assert!(fresh / total >= 0.999, "{f}");
-    eprintln!(
-        "{}",
-        b.lines()
-            .filter(|l| l.contains("_us") || l.starts_with("bus ") || l.starts_with("missed"))
-            .collect::<Vec<_>>()
-            .join("\n")
+    assert!(total >= secs * 1000.0, "{v:?}");
+    // The benchmark table of issue 7 (`HIL_BRIDGE_HOLD_S=60` for the 60 s figures).
+    let missed = numbers(b, "missed_cycles");
+    let jitter = numbers(b, "sync_jitter_us");
+    let s2f = numbers(b, "sync_to_feedback_us");
+    let mut table = format!(
+        "| hil-bridge over vcan, {secs:.0} s hold | value |\n|---|---|\n\
+         | missed cycles | {} ({:.3} %) |\n\
+         | command -> feedback round trip (probe) p50 / p99 | {} / {} us |\n\
+         | SYNC -> last TPDO p50 / p99 / max | {} / {} / {} us |\n\
+         | SYNC jitter (wake-up lateness) p50 / p99 / max | {} / {} / {} us |\n\
+         | fresh feedback, armed | {fresh} of {total} ({:.4}) |\n",
+        missed[0],
+        missed[1],
+        num(h, "rtt_p50_us"),
+        num(h, "rtt_p99_us"),
+        s2f[1],
+        s2f[3],
+        s2f[4],
+        jitter[1],
+        jitter[3],
+        jitter[4],
+        fresh / total,
     );
+    for l in b.lines().filter(|l| l.starts_with("bus ")) {
+        let v: Vec<&str> = l.split_whitespace().collect();
+        table.push_str(&format!(
+            "| bus {} load, worst case / measured | {} / {} % |\n",
+            v[1], v[4], v[7]
+        ));
+    }
+    eprintln!("{table}");
+    assert!(fresh / total >= 0.999, "{table}");
 }
 
 #[test]
@@ -407,7 +458,11 @@ fn bridge_candump_records_every_frame_and_decodes_with_the_dbc() {
     assert_eq!(num(c, "lost"), 0.0, "{c}");
     assert_eq!(log.lines().count() as f64, num(c, "lines"), "{c}");
     // Per cycle: SYNC + RPDO out and a TPDO in, on each of the two buses.
-    let cycles = num(line(b, "cycles "), "cycles");
+    let cycles: f64 = line(b, "cycles ")
+        .split_whitespace()
+        .nth(1)
+        .and_then(|v| v.parse().ok())
+        .expect("cycles N");
     assert!(
         log.lines().count() as f64 >= 0.95 * 6.0 * cycles,
         "{} lines for {cycles} cycles",

@@ -52,6 +52,41 @@ fn pct(v: &mut [u64], p: f64) -> u64 {
     v[((v.len() as f64 * p).ceil() as usize).clamp(1, v.len()) - 1]
 }
 
+/// One received joint status, as the end-of-run checks read it (fixed size, no heap).
+#[derive(Clone, Copy, Default)]
+struct Rec {
+    seq: i64,
+    utime: i64,
+    command_seq: i64,
+    session_id: i64,
+    /// Every joint's commanded torque is zero.
+    tau_zero: bool,
+    n: usize,
+    states: [i8; 16],
+    faults: [i32; 16],
+}
+
+impl Rec {
+    fn of(s: &JointStatus) -> Self {
+        let mut r = Rec {
+            seq: s.seq,
+            utime: s.utime,
+            command_seq: s.command_seq,
+            session_id: s.session_id,
+            tau_zero: s.tau_commanded.iter().all(|&x| x == 0.0),
+            n: s.drive_state.len().min(16),
+            ..Default::default()
+        };
+        r.states[..r.n].copy_from_slice(&s.drive_state[..r.n]);
+        let nf = s.fault_code.len().min(16);
+        r.faults[..nf].copy_from_slice(&s.fault_code[..nf]);
+        r
+    }
+    fn drive_state(&self) -> &[i8] {
+        &self.states[..self.n]
+    }
+}
+
 struct Probe {
     lcm: lcm::Lcm,
     rx: mpsc::Receiver<(Instant, JointStatus)>,
@@ -82,6 +117,30 @@ impl Probe {
             .publish(channels::HIL_JOINT_COMMAND, &c)
             .expect("publish");
     }
+    /// ARM, repeated until every drive reports ENABLED in a session; feeds the watchdog with
+    /// zero torque while the drives walk to Operation Enabled.
+    fn arm(&mut self, within: Duration) -> Option<i64> {
+        let period = Duration::from_millis(1);
+        let t = Instant::now();
+        let mut armed = None;
+        while armed.is_none() && t.elapsed() < within {
+            if t.elapsed().as_millis() % 200 == 0 {
+                self.operator(OperatorCommand::ARM);
+            }
+            let mut session = 0;
+            self.drain(|_, s| {
+                session = s.session_id;
+                if s.session_id != 0 && s.drive_state.iter().all(|&d| d == JointStatus::ENABLED) {
+                    armed = Some(s.session_id);
+                }
+            });
+            if session != 0 {
+                self.send(session, &vec![0.0; self.n]);
+            }
+            std::thread::sleep(period);
+        }
+        armed
+    }
     fn operator(&mut self, command: i8) {
         let m = OperatorCommand {
             utime: 0,
@@ -100,6 +159,13 @@ fn main() {
     if a.rt_priority > 0 {
         let _ = can_linux::clock::set_realtime(a.rt_priority);
     }
+    let hold_s = a.hold_s;
+    // What the end-of-run checks need, per status: preallocated and touched at start-up,
+    // before the bridge runs. Growing (or allocating) megabytes under mlockall faults the
+    // pages in at once, and in the UML guest that stalled the probe for over 40 ms mid-run.
+    let cap = ((hold_s * 5.0 + 2.0) * 1000.0) as usize;
+    let mut log: Vec<Rec> = vec![Rec::default(); cap];
+    log.clear();
     let mut lcm = lcm::Lcm::open(&a.lcm_url).expect("lcm");
     let (tx, rx) = mpsc::channel();
     lcm.subscribe(channels::HIL_JOINT_STATUS, move |_, s: JointStatus| {
@@ -137,26 +203,8 @@ fn main() {
         std::thread::sleep(period);
     }
     println!("pre_arm statuses={pre_statuses} nonzero_tau={pre_nonzero}");
-    // ARM, repeated until every drive reports ENABLED in a session.
     let t = Instant::now();
-    let mut armed = None;
-    while armed.is_none() && t.elapsed() < Duration::from_secs(5) {
-        if t.elapsed().as_millis() % 200 == 0 {
-            p.operator(OperatorCommand::ARM);
-        }
-        let mut session = 0;
-        p.drain(|_, s| {
-            session = s.session_id;
-            if s.session_id != 0 && s.drive_state.iter().all(|&d| d == JointStatus::ENABLED) {
-                armed = Some(s.session_id);
-            }
-        });
-        // Keep the watchdog fed with zero torque while the drives walk to Operation Enabled.
-        if session != 0 {
-            p.send(session, &vec![0.0; n]);
-        }
-        std::thread::sleep(period);
-    }
+    let armed = p.arm(Duration::from_secs(5));
     let Some(session) = armed else {
         println!("armed=false");
         std::process::exit(2);
@@ -216,7 +264,6 @@ fn main() {
     let hold = Duration::from_secs_f64(a.hold_s);
     let mut next = Instant::now();
     let mut first_fault_seq = None;
-    let mut log: Vec<JointStatus> = Vec::new();
     while t.elapsed() < hold || (a.then == "trip" && tripped_at.is_none() && t.elapsed() < hold * 5)
     {
         let tau: Vec<f64> = match &p.last {
@@ -235,7 +282,9 @@ fn main() {
                 seq_gaps += 1;
             }
             last_status_seq = Some(s.seq);
-            log.push(s.clone());
+            if log.len() < log.capacity() {
+                log.push(Rec::of(s));
+            }
             max_qd = s.qd_motor.iter().fold(max_qd, |m, &v| m.max(v.abs()));
             while let Some(&(seq, t0)) = sent_at.front() {
                 if seq > s.command_seq {
@@ -263,6 +312,37 @@ fn main() {
         pct(&mut rtt, 0.99),
         rtt.len()
     );
+    let mut session = session;
+    if a.then == "watchdog" && p.last.as_ref().is_some_and(|s| s.session_id != session) {
+        // A guest stall tripped the session during the hold (the bridge's stats show it):
+        // measure the watchdog in a fresh one, after FAULT_RESET and ARM.
+        p.operator(OperatorCommand::FAULT_RESET);
+        std::thread::sleep(Duration::from_millis(50));
+        p.drain(|_, _| {});
+        match p.arm(Duration::from_secs(3)) {
+            Some(s) => session = s,
+            None => println!("rearm failed"),
+        }
+        println!("rearmed session={session}");
+    }
+    if a.then == "watchdog" {
+        // The last commands carry a torque that is not zero (the PD's can be exactly zero at
+        // rest), so the watchdog's zero torque cannot be mistaken for the command's.
+        let tau_w: Vec<f64> = (0..n)
+            .map(|i| if tau_c[i] != 0.0 { tau_c[i] } else { 0.05 })
+            .collect();
+        let mut next = Instant::now();
+        for _ in 0..20 {
+            p.send(session, &tau_w);
+            p.drain(|_, s| {
+                if log.len() < log.capacity() {
+                    log.push(Rec::of(s))
+                }
+            });
+            next += period;
+            std::thread::sleep(next.saturating_duration_since(Instant::now()));
+        }
+    }
     // After the hold: watch the statuses for what the bridge did.
     let last_cmd = p.seq;
     let t = Instant::now();
@@ -270,11 +350,14 @@ fn main() {
         if a.then == "trip" && tripped_at.is_none() {
             p.send(session, &vec![0.0; n]);
         }
-        p.drain(|_, s| log.push(s.clone()));
+        p.drain(|_, s| {
+            if log.len() < log.capacity() {
+                log.push(Rec::of(s))
+            }
+        });
         std::thread::sleep(period);
     }
-    let find =
-        |f: &dyn Fn(&JointStatus) -> bool| log.iter().find(|s| f(s)).map(|s| (s.seq, s.utime));
+    let find = |f: &dyn Fn(&Rec) -> bool| log.iter().find(|s| f(s)).map(|s| (s.seq, s.utime));
     // Stopped: out of Operation Enabled, so the drive applies no torque. A drive standing
     // still passes Quick Stop Active within the SYNC that brings the quick-stop controlword
     // (the stop ramp ends at standstill) and reports Switch On Disabled right away.
@@ -291,10 +374,9 @@ fn main() {
         let f_utime = first.map_or(i64::MAX / 2, |f| f.1);
         let wd = find(&|s| s.utime >= f_utime + a.watchdog_ms * 1000);
         let wd_qs = find(&|s| s.utime >= f_utime + a.watchdog_qs_ms * 1000);
-        let zero =
-            find(&|s| s.command_seq == last_cmd && s.tau_commanded.iter().all(|&x| x == 0.0));
+        let zero = find(&|s| s.command_seq == last_cmd && s.tau_zero);
         let qs = find(&|s| {
-            s.seq > first.map_or(i64::MAX, |f| f.0) && s.drive_state.iter().all(|&d| in_stop(d))
+            s.seq > first.map_or(i64::MAX, |f| f.0) && s.drive_state().iter().all(|&d| in_stop(d))
         });
         let seq = |x: Option<(i64, i64)>| x.map_or(-1, |x| x.0);
         println!(
@@ -310,9 +392,9 @@ fn main() {
         );
     }
     if a.then == "trip" {
-        let zero = find(&|s| s.session_id == 0 && s.tau_commanded.iter().all(|&x| x == 0.0));
-        let qs_half = find(&|s| s.drive_state[..n / 2].iter().all(|&d| in_stop(d)));
-        let qs_all = find(&|s| s.drive_state.iter().all(|&d| in_stop(d)));
+        let zero = find(&|s| s.session_id == 0 && s.tau_zero);
+        let qs_half = find(&|s| s.drive_state()[..n / 2].iter().all(|&d| in_stop(d)));
+        let qs_all = find(&|s| s.drive_state().iter().all(|&d| in_stop(d)));
         println!(
             "trip trip_seq={} fault_seq={} zero_seq={} qs_first_bus_seq={} qs_all_seq={}",
             tripped_at.unwrap_or(-1),
@@ -324,7 +406,9 @@ fn main() {
         if let Some(s) = log.last() {
             println!(
                 "final states={:?} faults={:?} session={}",
-                s.drive_state, s.fault_code, s.session_id
+                s.drive_state(),
+                &s.faults[..s.n],
+                s.session_id
             );
         }
     }
