@@ -101,6 +101,9 @@ fn boot_and_run() -> Run {
         echo \"status=$?\"
         sleep 0.1
         kill $cd
+        echo '== functional_fd'
+        {tm} functional {common} --scenario {m16} --joints 6 --ifaces vcan0,vcan1 --fd
+        echo \"status=$?\"
         echo '== faults'
         {tm} faults {common} --scenario {planar} --joints 2 --ifaces vcan0
         echo \"status=$?\"
@@ -112,8 +115,10 @@ fn boot_and_run() -> Run {
         planar = scen("planar2dof_beacon.toml"),
     );
     let env = vcan(VcanOptions {
-        timeout: Duration::from_secs(120),
+        timeout: Duration::from_secs(180),
         rt_priority: Some(10),
+        // mtu 72 for the CAN FD run; classic frames pass unchanged.
+        fd: true,
         ..Default::default()
     });
     let (out, times) = env
@@ -279,6 +284,36 @@ fn plant_gets_scaled_signed_clamped_torque() {
         assert!(num(plant, "rows_at_mode") >= 250.0, "{plant}");
         assert_eq!(num(plant, "applied_while_disabled"), 0.0, "{plant}");
     }
+}
+
+#[test]
+fn can_fd_pdos_carry_velocity_and_the_same_torque() {
+    let b = section("functional_fd");
+    // The same SDO configuration, arming walk and commands as classic CAN, with TPDO1 as a
+    // 12-byte FD frame that adds velocity actual (0x606C).
+    assert!(lines(b, "config_failed").is_empty(), "{b}");
+    for n in 1..=6 {
+        let plant = line_with(b, "plant_torque", "node", &n.to_string());
+        let cmd = line_with(b, "command", "node", &n.to_string());
+        let applied = if n == 6 {
+            num(cmd, "permille").clamp(-500.0, 500.0)
+        } else {
+            num(cmd, "permille")
+        };
+        assert_eq!(num(plant, "applied_permille"), applied, "{plant}");
+        assert!(num(plant, "rows_at_mode") >= 250.0, "{plant}");
+    }
+    let l = lines(b, "position_check")[0];
+    assert!(num(l, "compared") >= 6.0 * 280.0, "{l}");
+    assert_eq!(num(l, "mismatched"), 0.0, "{l}");
+    let v = lines(b, "velocity_feedback")[0];
+    assert_eq!(field(v, "fd"), Some("true"), "{v}");
+    assert!(num(v, "with_velocity") >= num(l, "compared"), "{v} / {l}");
+    // Torque on every joint for 300 ms: the joints move, and the velocity says so.
+    assert!(num(v, "nonzero") >= 0.5 * num(v, "with_velocity"), "{v}");
+    // Classic CAN carries no velocity.
+    let c = lines(section("functional"), "velocity_feedback")[0];
+    assert_eq!(num(c, "with_velocity"), 0.0, "{c}");
 }
 
 #[test]

@@ -57,6 +57,10 @@ struct Args {
     /// SCHED_FIFO priority of this process and of the drives.
     #[arg(long)]
     rt_priority: Option<i32>,
+    /// CAN FD PDOs with bit-rate switch (TPDO1 then carries velocity actual); the interfaces
+    /// need mtu 72, and the drives are started with `--fd`.
+    #[arg(long)]
+    fd: bool,
 }
 
 type Res<T> = Result<T, String>;
@@ -109,6 +113,11 @@ struct Rig {
     yielded_cycles: u64,
     /// [`MasterConfig::sync_counter`] for the masters [`Rig::set_rated`] builds.
     sync_counter: Option<u8>,
+    /// [`MasterConfig::fd`] of every master.
+    fd: Option<bool>,
+    /// Recorded feedback that carried velocity actual (CAN FD), and how much of it was
+    /// non-zero.
+    velocity_feedback: (u64, u64),
 }
 
 /// An empty Vec whose `cap` elements have been written once, so that pushing in the 1 kHz loop
@@ -129,7 +138,9 @@ fn node(n: u8) -> NodeId {
 }
 
 impl Rig {
-    fn new(ifaces: &[String], joints: usize) -> Res<Self> {
+    fn new(args: &Args) -> Res<Self> {
+        let (ifaces, joints) = (&args.ifaces, args.joints);
+        let fd = args.fd.then_some(true);
         let per_bus = joints.div_ceil(ifaces.len());
         let mut buses = Vec::new();
         for (b, iface) in ifaces.iter().enumerate() {
@@ -146,9 +157,11 @@ impl Rig {
                     counts_per_rev: 1 << 20,
                 })
                 .collect();
-            let master = DriveMaster::new(MasterConfig::new(setups)).map_err(|e| e.to_string())?;
+            let mut cfg = MasterConfig::new(setups);
+            cfg.fd = fd;
+            let master = DriveMaster::new(cfg).map_err(|e| e.to_string())?;
             buses.push(Bus {
-                can: CanLinux::open(iface, false).map_err(|e| e.to_string())?,
+                can: CanLinux::open(iface, args.fd).map_err(|e| e.to_string())?,
                 master,
                 sdo: nodes
                     .iter()
@@ -180,6 +193,8 @@ impl Rig {
             incomplete: Vec::with_capacity(64),
             yielded_cycles: 0,
             sync_counter: None,
+            fd,
+            velocity_feedback: (0, 0),
         })
     }
 
@@ -198,6 +213,7 @@ impl Rig {
                 .collect();
             let mut cfg = MasterConfig::new(setups);
             cfg.sync_counter = self.sync_counter;
+            cfg.fd = self.fd;
             bus.master = DriveMaster::new(cfg).map_err(|e| e.to_string())?;
         }
         Ok(())
@@ -367,6 +383,12 @@ impl Rig {
                     if self.check_cycles && self.latency_us.len() < self.latency_us.capacity() {
                         self.latency_us.push(lat as u32);
                     }
+                    if self.record_feedback
+                        && let Some(v) = fb.velocity_counts_per_s
+                    {
+                        self.velocity_feedback.0 += 1;
+                        self.velocity_feedback.1 += (v != 0) as u64;
+                    }
                     if self.record_feedback && self.feedback.len() < self.feedback.capacity() {
                         self.feedback.push(Fb {
                             node: fb.node.get(),
@@ -452,6 +474,7 @@ fn spawn_drives(args: &Args, extra: &[String], trace: &Path) -> Res<Child> {
         .arg(args.ifaces.join(","))
         .arg("--trace")
         .arg(trace)
+        .args(args.fd.then_some("--fd"))
         .arg("--exit-after-sync-silence-ms")
         .arg("400")
         .args(extra)
@@ -568,9 +591,13 @@ fn print_transitions(rig: &Rig, from_event: usize, tag: &str) {
 }
 
 fn functional(args: &Args) -> Res<()> {
-    let trace = args.work_dir.join("functional.trace");
+    let trace = args.work_dir.join(if args.fd {
+        "functional_fd.trace"
+    } else {
+        "functional.trace"
+    });
     let child = spawn_drives(args, &[], &trace)?;
-    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let mut rig = Rig::new(args)?;
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
     // Invalid SDOs: unknown object, read-only object, unsupported mode, missing sub-index.
     let a = |index, sub| Address { index, sub };
@@ -666,6 +693,10 @@ fn functional(args: &Args) -> Res<()> {
     println!(
         "position_check compared={compared} mismatched={mismatched} missing={missing} \
          late={late}"
+    );
+    println!(
+        "velocity_feedback fd={} with_velocity={} nonzero={}",
+        args.fd, rig.velocity_feedback.0, rig.velocity_feedback.1
     );
     // Torque the plant got while each drive was Operation Enabled (statusword & 0x6F == 0x27).
     for n in 1..=args.joints as i64 {
@@ -830,7 +861,7 @@ fn faults(args: &Args) -> Res<()> {
         .map(|s| s.to_string())
         .collect();
     let child = spawn_drives(args, &extra, &trace)?;
-    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let mut rig = Rig::new(args)?;
     // SYNC with the CiA 301 counter: a steady TPDO delay shows as stale feedback.
     rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
@@ -993,7 +1024,7 @@ fn percentile(v: &mut [u32], p: f64) -> u32 {
 fn timing(args: &Args) -> Res<()> {
     let trace = args.work_dir.join("timing.trace");
     let child = spawn_drives(args, &[], &trace)?;
-    let mut rig = Rig::new(&args.ifaces, args.joints)?;
+    let mut rig = Rig::new(args)?;
     // With the SYNC counter an answer counts only for the SYNC it names, not a later one.
     rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
