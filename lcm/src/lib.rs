@@ -41,11 +41,17 @@
 //! [`DEFAULT_URL`] is udpm with ttl=0 (never leaves the host); [`MEMQ_URL`] is an in-process
 //! queue for tests; [`Lcm::log_writer`] / [`Lcm::log_reader`] use liblcm's `file://` provider.
 //! The [`log`] module reads and writes the same files without liblcm.
+//!
+//! # Direct udpm input for 1 kHz loops
+//!
+//! [`udpm_rx::UdpmRx`] reads the udpm group from the process's own socket (one `recvmmsg`
+//! per cycle, no receive thread), byte-compatible with liblcm, which stays the publisher.
 
 mod error;
 mod handle;
 pub mod log;
 mod sys;
+pub mod udpm_rx;
 
 pub use error::{DecodeFailure, Error, Result};
 pub use handle::{
