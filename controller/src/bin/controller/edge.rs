@@ -3,7 +3,7 @@
 //! LCM; pacing (clock or lockstep) is `main`'s job, which passes the monotonic time in.
 //!
 //! No allocation per cycle: statuses and camera frames decode in place (from the own udpm
-//! socket, [`crate::rx`], or liblcm's `subscribe_into` for memq://) and are copied into
+//! socket, [`lcm::udpm_rx`], or liblcm's `subscribe_into` for memq://) and are copied into
 //! fixed-size structs on a bounded channel; outgoing messages are built once with
 //! `num_joints`-element vectors and overwritten.
 //!
@@ -15,6 +15,7 @@
 use anyhow::Context;
 use crossbeam_channel::{Receiver, Sender};
 use lcm::Lcm;
+use lcm::udpm_rx::UdpmRx;
 use lcmtypes::Message;
 use lcmtypes::channels;
 use lcmtypes::hil::{
@@ -30,11 +31,13 @@ use controller::vsdc::CameraMeasurement;
 
 use crate::config::{BinConfig, GraspOrientation};
 use crate::planar::{PlanarController, PlanarMeasurement};
-use crate::rx::UdpmRx;
 
 /// Most joints of a supported robot (the 6-DOF arm); the planar arm uses the first two.
 const N: usize = 6;
 const INBOX: usize = 64;
+/// Datagrams per `recvmmsg` of the own udpm socket: a cycle normally brings one status, the
+/// node's own five publishes (multicast loop) and now and then a camera frame.
+pub const RX_SLOTS: usize = 32;
 
 /// One joint status, copied out of the LCM message.
 #[derive(Clone, Copy, Debug, Default)]
@@ -96,9 +99,11 @@ pub struct NodeCounters {
     /// planar law could not place).
     pub camera_dropped: u64,
     /// Own-socket input only: status or camera payloads that did not decode, and datagrams
-    /// that were not whole LCM messages.
+    /// that were not whole LCM messages (bad magic, truncated, bad channel, fragments).
     pub undecodable: u64,
     pub not_lcm: u64,
+    /// Own-socket input only: datagrams the kernel dropped while the socket buffer was full.
+    pub rx_overflow: u64,
 }
 
 /// Compute-time histogram, 1 us bins up to 5 ms (fixed size: no allocation).
@@ -250,7 +255,7 @@ fn push<T>(tx: &Sender<T>, otx: &Sender<()>, m: T) {
 
 impl ControllerNode {
     /// Loads the model and subscribes: through `udpm` (this process's own socket on the LCM
-    /// group, see [`crate::rx`]) when given, then `lcm` must never subscribe or be handled and
+    /// group, see [`lcm::udpm_rx`]) when given, then `lcm` must never subscribe or be handled and
     /// only publishes; otherwise through liblcm (memq:// in tests). The `Controller` itself is
     /// built when a session starts.
     pub fn new(lcm: &mut Lcm, cfg: BinConfig, udpm: Option<UdpmRx>) -> anyhow::Result<Self> {
@@ -364,7 +369,9 @@ impl ControllerNode {
         c.inbox_overflow += self.overflow.try_iter().count() as u64;
         if let Some(d) = &self.direct {
             c.undecodable = d.undecodable;
-            c.not_lcm = d.rx.dropped;
+            let r = d.rx.counters();
+            c.not_lcm = r.bad_magic + r.truncated + r.bad_channel + r.fragments;
+            c.rx_overflow = r.overflow;
         }
         c
     }

@@ -7,7 +7,7 @@
 //! answers each joint status with one command, for a plant in lockstep.
 //!
 //! Syscalls per cycle matter (in the UML guest each is a ~8 us ptrace round trip): over udpm the
-//! input is one non-blocking `recvmmsg` on the process's own socket ([`rx`]), liblcm only
+//! input is one non-blocking `recvmmsg` on the process's own socket ([`lcm::udpm_rx`]), liblcm only
 //! publishes (one `sendmsg` per message, no receive thread), and the clock is read twice (wake-up
 //! and end of cycle). Everything LCM stays on this thread; the QP worker is the library's.
 //!
@@ -21,7 +21,6 @@
 mod config;
 mod edge;
 mod planar;
-mod rx;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -30,6 +29,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, ValueEnum};
 use edge::ControllerNode;
+use lcm::udpm_rx::{UdpmRx, UdpmUrl, UrlError};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum Mode {
@@ -148,12 +148,14 @@ fn run() -> anyhow::Result<()> {
     let cfg = config::load(&args.config)?;
     // udpm: input on our own socket (one recvmmsg per cycle, no liblcm receive thread); liblcm
     // only publishes. Other providers (memq://): liblcm subscriptions.
-    let udpm = match rx::endpoint(&args.lcm_url).filter(|_| !args.liblcm_input) {
-        Some(ep) => {
-            let (group, port) = ep.map_err(|e| anyhow::anyhow!(e))?;
-            Some(rx::UdpmRx::open(group, port).with_context(|| args.lcm_url.clone())?)
-        }
-        None => None,
+    let udpm = match UdpmUrl::parse(&args.lcm_url) {
+        _ if args.liblcm_input => None,
+        Err(UrlError::NotUdpm(_)) => None,
+        Ok(url) => Some(
+            UdpmRx::open(&url, edge::RX_SLOTS)
+                .with_context(|| format!("own LCM receive socket on {}", args.lcm_url))?,
+        ),
+        Err(e) => return Err(e.into()),
     };
     let mut lcm = lcm::Lcm::open(&args.lcm_url)
         .map_err(|e| anyhow::anyhow!("opening {}: {e}", args.lcm_url))?;
@@ -500,11 +502,11 @@ mod tests {
         let optimal = cfg.controller.kvs_law == controller::core::KvsLaw::Optimal;
         let (mut lcm, mut feeder, direct) = match udpm {
             Some(url) => {
-                let (g, p) = rx::endpoint(url).unwrap().unwrap();
+                let ep = UdpmUrl::parse(url).unwrap();
                 (
                     lcm::Lcm::open(url).unwrap(),
                     Some(lcm::Lcm::open(url).unwrap()),
-                    Some(rx::UdpmRx::open(g, p).unwrap()),
+                    Some(UdpmRx::open(&ep, edge::RX_SLOTS).unwrap()),
                 )
             }
             None => (lcm::Lcm::memq().unwrap(), None, None),
