@@ -245,7 +245,7 @@ impl<W: Write> LogWriter<W> {
         }
     }
 
-    /// Appends one event stamped `timestamp` [µs]; returns its event number.
+    /// Appends one event stamped `timestamp` (µs); returns its event number.
     pub fn write_event(
         &mut self,
         timestamp: i64,
