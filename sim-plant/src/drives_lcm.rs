@@ -34,11 +34,22 @@ pub struct CellPublisher {
     camera: CameraMsg,
     truth: TargetTruth,
     truth_seq: i64,
+    /// The truth goes out every `truth_every`-th call (0 and 1: every call, as sim-plant).
+    truth_every: u32,
+    calls: u64,
     /// Messages published so far (camera, truth).
     pub published: (u64, u64),
 }
 
 impl CellPublisher {
+    /// Publishes the truth on every `truth_every`-th call (0 or 1: every call).
+    pub fn new(truth_every: u32) -> Self {
+        CellPublisher {
+            truth_every,
+            ..Default::default()
+        }
+    }
+
     /// Publishes the camera measurements due by the simulation's time now and the target truth
     /// of the state now (call once per simulation step).
     pub fn publish(&mut self, sim: &mut Simulation, lcm: &mut Lcm) -> lcm::Result<()> {
@@ -60,6 +71,10 @@ impl CellPublisher {
             c.orientation_sigma = m.orientation_sigma;
             lcm.publish(channels::HIL_CAMERA, &self.camera)?;
             self.published.0 += 1;
+        }
+        self.calls += 1;
+        if self.truth_every > 1 && (self.calls - 1) % self.truth_every as u64 != 0 {
+            return Ok(());
         }
         let tr = sim.truth();
         let t = &mut self.truth;
@@ -158,7 +173,7 @@ mod tests {
             t2.lock().unwrap().push(m)
         })
         .unwrap();
-        let mut p = CellPublisher::default();
+        let mut p = CellPublisher::new(1);
         let n = sim.plant().nv();
         for _ in 0..200 {
             sim.step_with_torque(&vec![0.0; n]).unwrap();
@@ -183,6 +198,20 @@ mod tests {
         assert!(cams.iter().all(|c| c.publish_utime >= c.capture_utime));
         // Wrong torque length is an error, not a panic.
         assert!(sim.step_with_torque(&[0.0]).is_err() || n == 1);
+    }
+
+    #[test]
+    fn truth_every_nth_step() {
+        let mut sim = sim();
+        let mut lcm = Lcm::memq().unwrap();
+        let n = sim.plant().nv();
+        let mut p = CellPublisher::new(10);
+        for _ in 0..25 {
+            sim.step_with_torque(&vec![0.0; n]).unwrap();
+            p.publish(&mut sim, &mut lcm).unwrap();
+        }
+        // Steps 1, 11 and 21.
+        assert_eq!(p.published.1, 3);
     }
 
     #[test]

@@ -92,6 +92,10 @@ struct Args {
     /// LCM URL the camera and truth are published on (a publish-only handle).
     #[arg(long, default_value = lcm::DEFAULT_URL)]
     lcm_url: String,
+    /// Publish the target truth every N-th physics step only (default 1: every step, as the
+    /// sim topology). Each message costs every subscribing LCM process about 5 syscalls.
+    #[arg(long, default_value_t = 1)]
+    truth_every: u32,
     /// Take fault injections (`--inject` specs in the `source` of a hil.operator_command on
     /// HIL_DRIVE_INJECT) from this LCM URL. Off by default; use a URL of its own (another
     /// port), since a subscribing handle receives every message sent to its group.
@@ -294,7 +298,7 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     } else {
         None
     };
-    let mut publisher = CellPublisher::default();
+    let mut publisher = CellPublisher::new(args.truth_every);
     let mut listener = match &args.inject_lcm_url {
         Some(url) => {
             Some(InjectListener::open(url).with_context(|| format!("--inject-lcm-url {url}"))?)
@@ -330,6 +334,7 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     // One clock read per wake-up: under UML every syscall is a ptrace round trip.
     let mut now = clock::now();
     let mut mask = 0u64;
+    let mut yielded = false;
     loop {
         for (b, bus) in buses.iter_mut().enumerate() {
             if mask & (1 << b) == 0 {
@@ -353,6 +358,20 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                 }
             }
         }
+        // A timer overdue by more than a cycle means this process was stalled, and the master
+        // may have woken with it, its SYNC not yet sent. Under SCHED_FIFO of equal priority a
+        // yield lets it run; the sockets are read again before a SYNC-loss timer can fire on
+        // a SYNC that is only late. A master that really stopped is still detected.
+        let overdue = joints.iter().filter_map(|j| j.drive.poll_timeout()).min();
+        if !yielded && overdue.is_some_and(|t| t <= now && now.micros_since(t) > STEP_US) {
+            yielded = true;
+            stats.yields += 1;
+            std::thread::yield_now();
+            mask = poller.wait(0)?;
+            now = clock::now();
+            continue;
+        }
+        yielded = false;
         for j in &mut joints {
             if j.drive.poll_timeout().is_some_and(|t| t <= now) {
                 j.drive.handle_timeout(now);
@@ -431,13 +450,14 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
     flush(&mut joints, &mut buses, &mut stats);
     let mut msg = format!(
         "virtual-drives: done after {:.3} s of plant time; syncs {:?}; steps late >1 ms {}, \
-         max lateness {} us, grid restarts {}; drive events {}; tx dropped {}; LCM published \
+         max lateness {} us, grid restarts {}, yields {}; drive events {}; tx dropped {}; LCM published \
          {:?} (camera, truth), errors {}, injections {} taken {} refused",
         sim.plant().time(),
         syncs,
         stats.late_steps,
         stats.max_late_us,
         stats.restarts,
+        stats.yields,
         stats.events,
         stats.tx_dropped,
         publisher.published,
@@ -460,6 +480,8 @@ struct LoopStats {
     late_steps: u64,
     /// Stalls after which the physics grid restarted instead of catching up.
     restarts: u64,
+    /// Overdue timers that made the loop yield to the master before handling them.
+    yields: u64,
     lcm_errors: u64,
     /// Injections taken from LCM, and those refused (bad spec, node, or list full).
     lcm_injections: u64,
