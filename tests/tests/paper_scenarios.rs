@@ -92,6 +92,19 @@ struct Figures {
     rel_path: Vec<Vector3<f64>>,
     /// Optimal law: (plans applied, failed + infeasible + late + busy, fallback steps).
     qp: Option<(u64, u64, u64)>,
+    /// Per joint: share of steps over the limit and worst excess [%].
+    joint_share: [f64; 6],
+    joint_worst: [f64; 6],
+    /// Per joint: share of steps where the reference torque alone, rnea(q, qd, qdd_d) without
+    /// the RDC robust/PID term, is over the limit.
+    ref_share: [f64; 6],
+    ref_worst: [f64; 6],
+    /// Share of steps over / worst excess after 2 s (tracking, not approaching).
+    late_share: f64,
+    late_worst: f64,
+    /// Largest J1-J3 joint tracking error |q_d - q| (link side) [rad]: how far the arm fell
+    /// behind the KVS reference.
+    ref_err_max: f64,
 }
 
 /// Runs `cfg` on `scenario` for `seconds` of simulated time, lockstep.
@@ -118,6 +131,12 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
     let (mut first_in, mut overshoot) = (false, 0.0f64);
     let mut q = [0.0; 6];
     let mut qd = [0.0; 6];
+    let mut jdata = robot_model::Data::new(&model);
+    let (mut joint_n, mut joint_worst) = ([0usize; 6], [0.0f64; 6]);
+    let (mut ref_n, mut ref_worst) = ([0usize; 6], [0.0f64; 6]);
+    let (mut late_n, mut late_worst) = (0usize, 0.0f64);
+    let mut ref_err_max = 0.0f64;
+    let gear: Vec<f64> = (0..3).map(|j| model.gear_ratio(j)).collect();
     for k in 0..steps {
         let now = sim.now_us();
         let d = sim.plant().outputs();
@@ -144,6 +163,36 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
         }
         worst13 = worst13.max(e13);
         worst = worst.max(excess);
+        for j in 0..3 {
+            ref_err_max = ref_err_max.max((out.reference.q_d[j] - q[j]).abs() / gear[j]);
+        }
+        if k >= 2000 {
+            if excess > 0.0 {
+                late_n += 1;
+            }
+            late_worst = late_worst.max(excess);
+        }
+        let tref = robot_model::rnea(
+            &model,
+            &mut jdata,
+            &q,
+            &qd,
+            &out.reference.qdd_d,
+            Coordinates::Motor,
+        )
+        .expect("rnea");
+        for j in 0..6 {
+            let e = ex(j);
+            if e > 0.0 {
+                joint_n[j] += 1;
+            }
+            joint_worst[j] = joint_worst[j].max(e);
+            let er = (tref[j].abs() / limits[j] - 1.0) * 100.0;
+            if er > 0.0 {
+                ref_n[j] += 1;
+            }
+            ref_worst[j] = ref_worst[j].max(er);
+        }
         sim.handle_command(&CommandIn {
             seq: k,
             session_id: sim.session_id(),
@@ -201,6 +250,13 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
                 c.fallback_steps,
             )
         }),
+        joint_share: joint_n.map(|n| n as f64 / steps as f64),
+        joint_worst,
+        ref_share: ref_n.map(|n| n as f64 / steps as f64),
+        ref_worst,
+        late_share: late_n as f64 / (steps - 2000).max(1) as f64,
+        late_worst,
+        ref_err_max,
     }
 }
 
@@ -220,6 +276,17 @@ fn report(name: &str, f: &Figures) {
         f.worst13_pct,
         f.qp
     );
+    let pc = |v: &[f64; 6], scale: f64| v.map(|x| (x * scale * 10.0).round() / 10.0);
+    println!(
+        "  J1-J3 worst |q_d - q| {:.1} mrad; after 2 s: over {:.1} %, worst {:.1} %; per joint: over {:?} %, worst {:?} %; reference torque alone: over {:?} %, worst {:?} %",
+        f.ref_err_max * 1e3,
+        f.late_share * 100.0,
+        f.late_worst,
+        pc(&f.joint_share, 100.0),
+        pc(&f.joint_worst, 1.0),
+        pc(&f.ref_share, 100.0),
+        pc(&f.ref_worst, 1.0)
+    );
 }
 
 /// The Fig 6 setting: K_kvs = 2 /s on every axis, boundary layer 0.2 m; the robust RDC with
@@ -236,13 +303,13 @@ fn aggressive() -> ControllerConfig {
     c
 }
 
-/// Mean angle between the relative path W - target and the x axis while W is 30-150 mm away
-/// (the final approach) [deg].
+/// Mean angle between the relative path W - target and the x axis while W is 50-150 mm away
+/// (the final approach; below 50 mm counts as converged and tracking) [deg].
 fn approach_angle_deg(f: &Figures) -> f64 {
     let a: Vec<f64> = f
         .rel_path
         .iter()
-        .filter(|r| (0.03..0.15).contains(&r.norm()))
+        .filter(|r| (CONVERGED_M..0.15).contains(&r.norm()))
         .map(|r| (r.x.abs() / r.norm()).acos().to_degrees())
         .collect();
     assert!(!a.is_empty(), "W never came within 30-150 mm of the target");
@@ -270,9 +337,10 @@ fn fig6_moderate_jacobian_converges_and_tracks() {
         f.rms_pos_m < 5.0 * f.rms_est_m,
         "tracking error not tied to the VSDC residual"
     );
-    // Orientation through the wrist IK: measured 0.025 rad against 5 mrad camera noise.
+    // Orientation through the wrist IK: measured 0.016 rad against 5 mrad camera noise
+    // (0.025 before the wrist feedforward stopped differencing the fused orientation steps).
     assert!(
-        f.rms_rot_rad < 0.05,
+        f.rms_rot_rad < 0.03,
         "RMS orientation {} rad",
         f.rms_rot_rad
     );
@@ -284,8 +352,8 @@ fn fig8_aggressive_jacobian_saturates() {
     let a = run(&swinging_scenario(), aggressive(), RUN_S);
     report("fig8 moderate", &m);
     report("fig8 aggressive", &a);
-    // The commanded J1-J3 torque hits the limits far more often (measured 14.9 % vs 4.6 % of
-    // steps) and further beyond them (834 % vs 512 % worst excess).
+    // The commanded J1-J3 torque hits the limits far more often (measured 12.2 % vs 2.6 % of
+    // steps) and further beyond them (834 % vs 407 % worst excess).
     assert!(
         a.sat13_share > 2.0 * m.sat13_share,
         "{} vs {}",
@@ -294,60 +362,129 @@ fn fig8_aggressive_jacobian_saturates() {
     );
     assert!(a.worst13_pct > 300.0, "worst excess {} %", a.worst13_pct);
     assert!(a.worst13_pct > m.worst13_pct);
-    // Tracking degrades: after W first arrives within 50 mm, the saturated run loses lock by
-    // up to 96 mm (moderate: 50 mm). Its steady RMS once settled is not worse (9.3 vs 16.3 mm).
+    // Tracking degrades: the clamped torque cannot follow the reference, and the arm falls up
+    // to 100 mrad (about 100 mm at the wrist) behind q_d (moderate: 34 mrad). Its steady RMS
+    // once settled is not worse (9.3 vs 16.4 mm): the damage is done during the approach.
     assert!(
-        a.overshoot_m > 1.5 * m.overshoot_m,
-        "overshoot {} vs {} m",
-        a.overshoot_m,
-        m.overshoot_m
+        a.ref_err_max > 2.0 * m.ref_err_max,
+        "|q_d - q| {} vs {} rad",
+        a.ref_err_max,
+        m.ref_err_max
     );
 }
 
-#[test]
-fn fig12_constrained_optimal_keeps_torque_in_limits() {
+/// Fig 12: the Fig 8 gain with the constrained optimal KVS for J1-J3.
+///
+/// What kept the command over the limits before (measured here, 39 % of steps, worst 260 %,
+/// J4 680 %): (1) the J4-J6 reference stepped at every fused frame (fixed in the wrist
+/// feedforward); (2) the QP plans right up to tau_max, and with no effort term in eq 10 it
+/// does so whenever there is any error, so everything eq 12 does not see lands on top of a
+/// command already at the limit: the RDC robust term (M K_rdc = 1.6-2.1 Nm at K_rdc = 2000,
+/// 40-70 % of the J1-J3 limits), the eq 13 feedback, the plant's friction, and the flexible
+/// joints' response to the plan's torque steps (a rigid plant without noise gives 9 % worst).
+/// The method's answer, used here: the QP's torque rows keep `tau_reserve` = 25 % of each
+/// limit back, and the feedback terms are sized to fit in it: K_rdc = 300 on J1-J3
+/// (M K_rdc = 0.21-0.31 Nm, 6-10 %), eq 13 kp = 50 /s^2, kd = 10 /s, friction ~4 %, leaving
+/// ~10 % for the simplified, frozen M, C, G. mu = 0.003 s^2 weighs the velocity error a little
+/// more so a new frame's correction is spread over the period instead of one torque step.
+fn fig12_optimal() -> ControllerConfig {
     let mut c = aggressive();
     c.kvs_law = KvsLaw::Optimal;
     // The default 30 motor rad/s (0.1-0.15 rad/s at the 1:200-320 gears) cannot follow a
     // 0.8 m/s swing; the drives' 418.9 rad/s (4000 rpm) is the real limit.
     c.optimal.v_max = [418.9; 3];
+    c.optimal.tau_reserve = 0.25;
+    c.optimal.mu = 0.003;
+    c.optimal.feedback_kp = [50.0; 3];
+    c.optimal.feedback_kd = [10.0; 3];
+    if let controller::rdc::RdcLaw::Robust { k_rdc, .. } = &mut c.rdc.law {
+        k_rdc[..3].fill(300.0);
+    }
+    c
+}
+
+#[test]
+fn fig12_constrained_optimal_keeps_torque_in_limits() {
     let a = run(&swinging_scenario(), aggressive(), RUN_S);
-    let f = run(&swinging_scenario(), c, RUN_S);
+    let f = run(&swinging_scenario(), fig12_optimal(), RUN_S);
     report("fig12 jacobian", &a);
     report("fig12 optimal", &f);
     let (applied, failed, fallback_steps) = f.qp.expect("optimal law counters");
     // One plan per 30 Hz frame: 8 s gives 240 frames, less the first before the target is seen.
     assert!(applied >= 200, "plans applied {applied}");
-    println!("QP failures {failed}, fallback steps {fallback_steps}");
-    // Tracking converges: measured 1.0 s and 7.8 mm RMS (the Jacobian law: 1.46 s, 9.3 mm).
+    assert_eq!((failed, fallback_steps), (0, 0), "QP failures / fallback");
+    // Tracking converges: measured 1.72 s and 12.9 mm RMS (the Jacobian law: 0.9 s, 9.3 mm).
     let t = f
         .convergence_s
         .expect("W never stayed within 50 mm of the target");
     assert!(t < 3.0, "convergence {t} s");
     assert!(f.rms_pos_m < 0.025, "RMS position {} m", f.rms_pos_m);
-    // The QP's torque rows cut the worst J1-J3 excess: measured 260 % vs 834 %. They do NOT
-    // keep the command inside the limits as in the paper (39 % of steps over, see the report):
-    // the RDC robust term and feedback on the flexible, noisy plant are outside the QP's model.
+    // Torque: measured over the limit on 4.4 % of steps, worst 35 % (J4, which the QP does not
+    // plan; J1-J3 29 %), and once tracking (after 2 s) 3.7 % of steps, worst 16 %. The
+    // Jacobian law at the same gain: 12 % of steps, worst 834 %. Bounds with some room for
+    // the other laws' changes: 8 % / 60 % overall, 6 % / 30 % once tracking.
     assert!(
-        f.worst13_pct < 0.5 * a.worst13_pct,
+        f.sat_share < 0.08,
+        "over the limit on {} of steps",
+        f.sat_share
+    );
+    assert!(
+        f.worst_excess_pct < 60.0,
+        "worst excess {} %",
+        f.worst_excess_pct
+    );
+    assert!(
+        f.late_share < 0.06,
+        "tracking: over on {} of steps",
+        f.late_share
+    );
+    assert!(
+        f.late_worst < 30.0,
+        "tracking: worst excess {} %",
+        f.late_worst
+    );
+    assert!(
+        f.worst_excess_pct < 0.1 * a.worst_excess_pct,
         "{} vs {}",
-        f.worst13_pct,
-        a.worst13_pct
+        f.worst_excess_pct,
+        a.worst_excess_pct
+    );
+    // And the arm can follow its reference: at most 14.8 mrad behind q_d (Jacobian: 100).
+    assert!(
+        f.ref_err_max < 0.3 * a.ref_err_max,
+        "|q_d - q| {} vs {} rad",
+        f.ref_err_max,
+        a.ref_err_max
     );
 }
 
+/// Fig 7. The scenario starts W 0.53 m short of the grasp point almost purely along x
+/// (-527, 1, 53 mm); what bends the relative path away from x is the swing in y-z that the arm
+/// has not yet synchronised with (0.8 m/s peak), not the start offset. With equal gains of
+/// 2 /s it lags the swing by tens of mm in y-z while x closes; a smaller x gain alone
+/// (0.5, 2, 2) slows x but leaves that y-z lag (measured 12.0 deg). Synchronising first means
+/// the y-z gain dominates: K_kvs = (0.5, 8, 8) tracks the swing in y-z within a few mm, and W
+/// then closes in along x. (The controller's unit test shows the pure kinematic effect on a
+/// start offset with y-z components: 54 vs 0.2 deg.)
 #[test]
 fn fig7_reduced_x_gain_approaches_along_x() {
     let eq = run(&swinging_scenario(), moderate(), RUN_S);
     let mut c = moderate();
-    c.jacobian.k_kvs = [0.5, 2.0, 2.0];
+    c.jacobian.k_kvs = [0.5, 8.0, 8.0];
     let sh = run(&swinging_scenario(), c, RUN_S);
     report("fig7 equal", &eq);
     report("fig7 shaped", &sh);
     let (a_eq, a_sh) = (approach_angle_deg(&eq), approach_angle_deg(&sh));
     println!("approach angle to x: equal gains {a_eq:.1} deg, reduced x gain {a_sh:.1} deg");
-    // Measured 23.0 deg vs 16.0 deg: the reduced x gain brings the final approach closer to x.
-    assert!(a_sh < a_eq - 4.0, "equal {a_eq} deg, shaped {a_sh} deg");
+    // Measured 20.1 deg vs 6.6 deg.
+    assert!(
+        a_eq > 15.0,
+        "equal gains should approach at an angle: {a_eq} deg"
+    );
+    assert!(
+        a_sh < 10.0,
+        "reduced x gain should approach along x: {a_sh} deg"
+    );
     assert!(sh.convergence_s.is_some(), "shaped run never converged");
 }
 
@@ -577,11 +714,11 @@ fn fig10_planar_2dof_constrained_kvs_follows_the_beacon() {
     assert!(last_outside < 2000, "converged only at step {last_outside}");
     // PSD noise 0.001 image units at 0.5 m depth is 0.5 mm; measured 1.6 mm RMS.
     assert!(rms < 0.005, "RMS {rms} m");
-    // "Torque mostly within limits": measured over on 4.8 % of steps, worst 71 %.
+    // "Torque mostly within limits": measured over on 4.2 % of steps, worst 37 %.
     assert!(
         (sat as f64) < 0.10 * steps as f64,
         "over the limit on {sat} steps"
     );
-    assert!(worst < 100.0, "worst excess {worst} %");
+    assert!(worst < 60.0, "worst excess {worst} %");
     assert!(c.plans_applied >= 200, "{c:?}");
 }
