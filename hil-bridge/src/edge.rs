@@ -179,4 +179,50 @@ mod tests {
         assert_eq!(hil::JointStatus::decode(&buf[..n]).unwrap(), out);
         assert_eq!(cia402_code(None), hil::DriveStatus::UNKNOWN);
     }
+
+    #[test]
+    fn bridge_status_fills_in_place_and_encodes() {
+        use crate::bridge::{BusReport, DriveReport};
+        let s = BridgeStatus {
+            at: canopen::Instant::from_micros(5000),
+            seq: 3,
+            session_id: 9,
+            drives: vec![
+                DriveReport {
+                    node: 1,
+                    heartbeat_age_us: Some(120),
+                    ..Default::default()
+                },
+                DriveReport {
+                    node: 2,
+                    joint: 1,
+                    ..Default::default()
+                },
+            ],
+            buses: vec![BusReport {
+                name: "arm_a".into(),
+                measured_load: 0.25,
+                error_frames: 1,
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let mut out = hil::BridgeStatus::default();
+        bridge_status(&s, 4, &mut out);
+        let caps = (out.drives.capacity(), out.buses[0].name.capacity());
+        // A second fill reuses every array and string.
+        bridge_status(&s, 4, &mut out);
+        assert_eq!((out.drives.capacity(), out.buses[0].name.capacity()), caps);
+        assert_eq!(
+            (out.utime, out.seq, out.session_id, out.overruns),
+            (5000, 3, 9, 4)
+        );
+        assert_eq!((out.num_drives, out.num_buses), (2, 1));
+        assert_eq!(out.drives[0].heartbeat_age_us, 120);
+        assert_eq!(out.drives[1].heartbeat_age_us, -1);
+        assert_eq!(out.buses[0].name, "arm_a");
+        assert_eq!(out.buses[0].state, hil::BusStatus::ERROR_WARNING);
+        let bytes = out.encode_to_vec().unwrap();
+        assert_eq!(hil::BridgeStatus::decode(&bytes).unwrap(), out);
+    }
 }
