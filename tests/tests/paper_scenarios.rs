@@ -105,6 +105,10 @@ struct Figures {
     /// Largest J1-J3 joint tracking error |q_d - q| (link side) [rad]: how far the arm fell
     /// behind the KVS reference.
     ref_err_max: f64,
+    /// Optimal law: interior-point iterations and solve wall times [s] of the applied plans
+    /// (diagnostics: times depend on the machine's load and are never asserted).
+    qp_iterations: Vec<u32>,
+    qp_times: Vec<f64>,
 }
 
 /// Runs `cfg` on `scenario` for `seconds` of simulated time, lockstep.
@@ -136,6 +140,8 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
     let (mut ref_n, mut ref_worst) = ([0usize; 6], [0.0f64; 6]);
     let (mut late_n, mut late_worst) = (0usize, 0.0f64);
     let mut ref_err_max = 0.0f64;
+    let (mut qp_iterations, mut qp_times) = (Vec::new(), Vec::new());
+    let mut applied_before = 0;
     let gear: Vec<f64> = (0..3).map(|j| model.gear_ratio(j)).collect();
     for k in 0..steps {
         let now = sim.now_us();
@@ -163,6 +169,13 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
         }
         worst13 = worst13.max(e13);
         worst = worst.max(excess);
+        if let Some(c) = ctl.optimal_counters()
+            && c.plans_applied > applied_before
+        {
+            applied_before = c.plans_applied;
+            qp_iterations.extend(ctl.optimal_last_iterations());
+            qp_times.extend(ctl.optimal_last_solve_time());
+        }
         for j in 0..3 {
             ref_err_max = ref_err_max.max((out.reference.q_d[j] - q[j]).abs() / gear[j]);
         }
@@ -257,6 +270,8 @@ fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
         late_share: late_n as f64 / (steps - 2000).max(1) as f64,
         late_worst,
         ref_err_max,
+        qp_iterations,
+        qp_times,
     }
 }
 
@@ -287,6 +302,22 @@ fn report(name: &str, f: &Figures) {
         pc(&f.ref_share, 100.0),
         pc(&f.ref_worst, 1.0)
     );
+    if !f.qp_iterations.is_empty() {
+        let mut it = f.qp_iterations.clone();
+        it.sort();
+        let mut t = f.qp_times.clone();
+        t.sort_by(f64::total_cmp);
+        let pct = |p: f64| ((t.len() - 1) as f64 * p).round() as usize;
+        println!(
+            "  QP over {} plans: iterations p50 {} max {}; solve wall time p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+            it.len(),
+            it[it.len() / 2],
+            it[it.len() - 1],
+            t[pct(0.5)] * 1e3,
+            t[pct(0.99)] * 1e3,
+            t[t.len() - 1] * 1e3
+        );
+    }
 }
 
 /// The Fig 6 setting: K_kvs = 2 /s on every axis, boundary layer 0.2 m; the robust RDC with
@@ -516,13 +547,17 @@ fn lockstep_runs_are_bit_for_bit_repeatable() {
     // The optimal law solves its QP inline in lockstep, so it repeats too.
     let mut c = moderate();
     c.kvs_law = KvsLaw::Optimal;
-    let a = run(&swinging_scenario(), c.clone(), 2.0);
-    let b = run(&swinging_scenario(), c, 2.0);
+    let mut a = run(&swinging_scenario(), c.clone(), 2.0);
+    let mut b = run(&swinging_scenario(), c, 2.0);
     assert!(
         a.qp.is_some_and(|(applied, _, _)| applied > 50),
         "{:?}",
         a.qp
     );
+    assert!(a.qp_iterations.iter().all(|&i| i > 0));
+    // Everything but the solve wall times, which are the machine's, not the run's.
+    a.qp_times.clear();
+    b.qp_times.clear();
     assert_eq!(a, b);
 }
 
