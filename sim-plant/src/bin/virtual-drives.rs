@@ -358,12 +358,13 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                 }
             }
         }
-        // A timer overdue by more than a cycle means this process was stalled, and the master
-        // may have woken with it, its SYNC not yet sent. Under SCHED_FIFO of equal priority a
-        // yield lets it run; the sockets are read again before a SYNC-loss timer can fire on
-        // a SYNC that is only late. A master that really stopped is still detected.
+        // Before a drive timer fires (SYNC loss, heartbeat, stop ramp: a few per second), yield
+        // once and read the sockets again: after a stall of the guest the master may be
+        // runnable with its SYNC not yet sent, and under SCHED_FIFO of equal priority the
+        // yield lets it run, so a SYNC that is only late is not taken for a lost one. A master
+        // that really stopped is still detected, a yield later.
         let overdue = joints.iter().filter_map(|j| j.drive.poll_timeout()).min();
-        if !yielded && overdue.is_some_and(|t| t <= now && now.micros_since(t) > STEP_US) {
+        if !yielded && overdue.is_some_and(|t| t <= now) {
             yielded = true;
             stats.yields += 1;
             std::thread::yield_now();
@@ -480,7 +481,7 @@ struct LoopStats {
     late_steps: u64,
     /// Stalls after which the physics grid restarted instead of catching up.
     restarts: u64,
-    /// Overdue timers that made the loop yield to the master before handling them.
+    /// Expired drive timers that made the loop yield to the master before handling them.
     yields: u64,
     lcm_errors: u64,
     /// Injections taken from LCM, and those refused (bad spec, node, or list full).

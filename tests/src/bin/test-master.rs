@@ -663,6 +663,7 @@ fn functional(args: &Args) -> Res<()> {
         })
     })?;
     print_transitions(&rig, ev1, "quick_stop");
+    print_events(&rig, ev1, "quick_stop");
     for bus in &mut rig.buses {
         bus.master.disarm();
     }
