@@ -27,6 +27,8 @@ pub const PLAN_JSON: &str = "plan.json";
 pub const RUN_LOG: &str = "run.lcm";
 /// The CAN traffic of a hil run, `candump -L` format, written by hil-bridge.
 pub const CANDUMP_LOG: &str = "candump.log";
+/// The progress lines of a hil run, written in the guest and printed by the outer bench.
+pub const PROGRESS_LOG: &str = "progress.log";
 
 /// The repository's `scenarios/` directory (where scenario names are looked up).
 pub fn scenarios_dir() -> PathBuf {
@@ -257,11 +259,28 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         stop_grace_s: 2.0,
         arm_when,
         procs,
+        progress_file: (topology == Topology::Hil).then(|| run_dir.join(PROGRESS_LOG)),
     };
     let text = serde_json::to_string_pretty(&plan)?;
     std::fs::write(run_dir.join(PLAN_JSON), text)?;
     std::fs::copy(&sc.source, run_dir.join("scenario.toml"))?;
     Ok((sc, plan))
+}
+
+/// Prints the complete lines of `path` past byte `from`; returns the new offset.
+fn print_new_lines(path: &Path, from: usize) -> usize {
+    let Ok(bytes) = std::fs::read(path) else {
+        return from;
+    };
+    let end = bytes
+        .get(from..)
+        .and_then(|b| b.iter().rposition(|c| *c == b'\n'))
+        .map_or(from, |i| from + i + 1);
+    if end > from {
+        print!("{}", String::from_utf8_lossy(&bytes[from..end]));
+        let _ = std::io::Write::flush(&mut std::io::stdout());
+    }
+    end
 }
 
 /// Runs the inner supervisor for `plan` in the topology's isolated environment and returns
@@ -333,17 +352,27 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
             let done = std::sync::atomic::AtomicBool::new(false);
             let stop_file = plan.run_dir.join(supervise::STOP_FILE);
             let _ = std::fs::remove_file(&stop_file);
+            let progress = plan.progress_file.clone();
             let out = std::thread::scope(|s| {
                 s.spawn(|| {
-                    while !done.load(std::sync::atomic::Ordering::SeqCst) {
-                        if supervise::stop_requested() {
+                    let mut shown = 0;
+                    let mut stop_sent = false;
+                    loop {
+                        let finished = done.load(std::sync::atomic::Ordering::SeqCst);
+                        if let Some(p) = &progress {
+                            shown = print_new_lines(p, shown);
+                        }
+                        if finished {
+                            break;
+                        }
+                        if supervise::stop_requested() && !stop_sent {
+                            stop_sent = true;
                             if let Err(e) = std::fs::write(&stop_file, b"SIGINT\n") {
                                 eprintln!(
                                     "bench: cannot stop the guest run: {}: {e}",
                                     stop_file.display()
                                 );
                             }
-                            break;
                         }
                         std::thread::sleep(Duration::from_millis(50));
                     }

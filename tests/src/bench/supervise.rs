@@ -58,6 +58,10 @@ pub struct Plan {
     pub arm_when: ArmWhen,
     /// In start order; stopped in reverse.
     pub procs: Vec<ProcSpec>,
+    /// Write the progress lines here instead of stdout (hil: the guest's stdout reaches the
+    /// terminal only when the guest ends; the outer bench prints this file as it grows).
+    #[serde(default)]
+    pub progress_file: Option<PathBuf>,
 }
 
 /// How the run ended, written to `<run_dir>/outcome.json` for the outer bench.
@@ -242,6 +246,7 @@ fn drive_faulted(d: &DriveStatus) -> bool {
 struct Progress {
     tty: bool,
     last: Option<Instant>,
+    file: Option<File>,
 }
 
 impl Progress {
@@ -258,6 +263,10 @@ impl Progress {
             "[{elapsed:6.1} / {total:.1} s] |e_p| {err:>9}  overruns {}  QP fallbacks {}  events {}",
             r.overruns, r.qp_fallbacks, r.events
         );
+        if let Some(f) = &mut self.file {
+            let _ = writeln!(f, "bench: {line}");
+            return;
+        }
         let mut out = std::io::stdout().lock();
         let _ = if self.tty {
             write!(out, "\r{line}\x1b[K")
@@ -466,9 +475,14 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     };
     operator(&mut lcm, OperatorCommand::ARM)?;
     let armed = Instant::now();
+    let file = plan
+        .progress_file
+        .as_ref()
+        .and_then(|p| File::create(p).ok());
     let mut progress = Progress {
-        tty: std::io::stdout().is_terminal(),
+        tty: file.is_none() && std::io::stdout().is_terminal(),
         last: None,
+        file,
     };
     let result = (|| {
         loop {

@@ -7,10 +7,11 @@
 //! ```
 //!
 //! The run directory (default `runs/<UTC time>-<scenario>/`) ends up with `run.lcm` (all LCM
-//! traffic, lcm-logger format), one `<process>.log` per process, `candump.log` for hil runs,
-//! `plan.json`, `outcome.json`, the plots and `summary.md` / `summary.json`. Exit status: 0 on
-//! success within the scenario's bounds, 1 when a process failed (named), 2 when the run
-//! finished outside its bounds, 130 when interrupted.
+//! traffic, lcm-logger format), one `<process>.log` per process, `candump.log` (written by
+//! hil-bridge) and `progress.log` for hil runs, `plan.json`, `outcome.json`, the plots and
+//! `summary.md` / `summary.json`. Exit status: 0 on success within the scenario's bounds, 1
+//! when a process failed (named), 2 when the run finished outside its bounds, 130 when
+//! interrupted (Ctrl-C; in hil runs passed to the guest as the run directory's `stop` file).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
