@@ -408,7 +408,8 @@ fn fig8_aggressive_jacobian_saturates() {
 ///
 /// What kept the command over the limits before (measured here, 39 % of steps, worst 260 %,
 /// J4 680 %): (1) the J4-J6 reference stepped at every fused frame (fixed in the wrist
-/// feedforward); (2) the QP plans right up to tau_max, and with no effort term in eq 10 it
+/// feedforward; the wrist reference acceleration is also bounded to 60 % of each wrist motor's
+/// torque over its inertia, since J4-J6 are not in the QP); (2) the QP plans right up to tau_max, and with no effort term in eq 10 it
 /// does so whenever there is any error, so everything eq 12 does not see lands on top of a
 /// command already at the limit: the RDC robust term (M K_rdc = 1.6-2.1 Nm at K_rdc = 2000,
 /// 40-70 % of the J1-J3 limits), the eq 13 feedback, the plant's friction, and the flexible
@@ -450,17 +451,18 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
         .expect("W never stayed within 50 mm of the target");
     assert!(t < 3.0, "convergence {t} s");
     assert!(f.rms_pos_m < 0.025, "RMS position {} m", f.rms_pos_m);
-    // Torque: measured over the limit on 4.4 % of steps, worst 35 % (J4, which the QP does not
-    // plan; J1-J3 29 %), and once tracking (after 2 s) 3.7 % of steps, worst 16 %. The
-    // Jacobian law at the same gain: 12 % of steps, worst 834 %. Bounds with some room for
-    // the other laws' changes: 8 % / 60 % overall, 6 % / 30 % once tracking.
+    // Torque: measured over the limit on 4.2 % of steps, worst 29 % (J3; J4-J6, which the QP
+    // does not plan, stay within 23 % through the wrist acceleration bound), and once tracking
+    // (after 2 s) 3.6 % of steps, worst 16 %. The Jacobian law at the same gain: 12 % of
+    // steps, worst 834 %. Bounds with some room for the other laws' changes: 7 % / 45 %
+    // overall, 6 % / 30 % once tracking.
     assert!(
-        f.sat_share < 0.08,
+        f.sat_share < 0.07,
         "over the limit on {} of steps",
         f.sat_share
     );
     assert!(
-        f.worst_excess_pct < 60.0,
+        f.worst_excess_pct < 45.0,
         "worst excess {} %",
         f.worst_excess_pct
     );

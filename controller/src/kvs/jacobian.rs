@@ -42,6 +42,11 @@ pub struct JacobianKvsConfig {
     /// Time constant over which the step of the wrist IK solution at a fused measurement is
     /// fed forward instead of in one control step [s]; one vision period by default.
     pub wrist_correction_tau: f64,
+    /// J4-J6 are not in the optimal KVS's QP; their reference acceleration is bounded to this
+    /// share of each motor's torque limit over its own inertia (the diagonal of M at q = 0,
+    /// where the rotor dominates), leaving the rest for gravity, coupling and RDC feedback.
+    /// 0 turns the bound off.
+    pub wrist_torque_share: f64,
     /// Dynamic-surface filter time constant [s].
     pub filter_tau: f64,
     /// Motor velocity limit per joint applied to the raw command [rad/s]; empty = model limits.
@@ -59,6 +64,7 @@ impl Default for JacobianKvsConfig {
             phi: [0.2; 3],
             k_wrist: 5.0,
             wrist_correction_tau: 0.033,
+            wrist_torque_share: 0.6,
             filter_tau: 0.01,
             v_max: Vec::new(),
             tool_frame: "tool0".into(),
@@ -90,6 +96,13 @@ impl JacobianKvsConfig {
             "kvs.jacobian.wrist_correction_tau",
             self.wrist_correction_tau,
         )?;
+        if !(self.wrist_torque_share.is_finite() && (0.0..=1.0).contains(&self.wrist_torque_share))
+        {
+            return Err(ConfigError::new(
+                "kvs.jacobian.wrist_torque_share",
+                format!("must be in [0, 1], got {}", self.wrist_torque_share),
+            ));
+        }
         pos("kvs.jacobian.filter_tau", self.filter_tau)?;
         pos("kvs.jacobian.min_det", self.min_det)?;
         if !self.v_max.is_empty() && self.v_max.len() != 6 {
@@ -143,6 +156,8 @@ pub struct JacobianKvs {
     wr_ff: [f64; 3],
     /// Part of the fused orientation corrections not yet fed forward [motor rad].
     wr_pending: [f64; 3],
+    /// Bound on the J4-J6 reference acceleration [motor rad/s^2]; infinite when off.
+    wrist_qdd_max: [f64; 3],
     filters: [DynamicSurfaceFilter; 6],
     started: bool,
 }
@@ -162,6 +177,19 @@ impl JacobianKvs {
         }
         let filters = [DynamicSurfaceFilter::new(cfg.filter_tau, 0.0); 6];
         let gear123 = (0..3).map(|j| model.gear_ratio(j)).product();
+        let mut wrist_qdd_max = [f64::INFINITY; 3];
+        if cfg.wrist_torque_share > 0.0 {
+            let mut data = robot_model::Data::new(model);
+            let m = robot_model::crba(model, &mut data, &[0.0; 6], Coordinates::Motor)
+                .map_err(|e| ConfigError::new("kvs.jacobian", e.to_string()))?;
+            let limits: Vec<f64> = model.torque_limits().collect();
+            for j in 0..3 {
+                let inertia = m[(3 + j, 3 + j)];
+                if inertia > 0.0 {
+                    wrist_qdd_max[j] = cfg.wrist_torque_share * limits[3 + j] / inertia;
+                }
+            }
+        }
         Ok(Self {
             cfg,
             arm,
@@ -170,6 +198,7 @@ impl JacobianKvs {
             wr_prev: None,
             wr_ff: [0.0; 3],
             wr_pending: [0.0; 3],
+            wrist_qdd_max,
             filters,
             started: false,
         })
@@ -285,7 +314,16 @@ impl JacobianKvs {
             }
         };
         for j in 0..6 {
-            let c = cmd[j].clamp(-self.v_max[j], self.v_max[j]);
+            let mut c = cmd[j].clamp(-self.v_max[j], self.v_max[j]);
+            if j >= 3 {
+                // The filter's acceleration is exp(-dt / tau) (c - qd_f) / tau, so bounding the
+                // command's distance from qd_f bounds qdd_d exactly, and q_d, qd_d, qdd_d stay
+                // consistent.
+                let f = &self.filters[j];
+                let tau = f.tau.max(dt);
+                let reach = self.wrist_qdd_max[j - 3] * tau / (-dt / tau).exp();
+                c = c.clamp(f.qd_f - reach, f.qd_f + reach);
+            }
             self.filters[j].step(dt, c);
             out.q_d[j] = self.filters[j].q_d;
             out.qd_d[j] = self.filters[j].qd_f;
@@ -448,6 +486,57 @@ mod tests {
             .map(|j| (wr[j] - q_ref[3 + j]).abs())
             .fold(0.0, f64::max);
         assert!(err < 0.01, "wrist still {err} motor rad off after 0.6 s");
+    }
+
+    #[test]
+    fn wrist_reference_acceleration_stays_within_the_torque_share() {
+        let model = m16();
+        let mut kvs = JacobianKvs::new(&model, JacobianKvsConfig::default()).unwrap();
+        let lim = kvs.wrist_qdd_max;
+        // 0.6 x 2, 1, 1 Nm over J4-J6's motor-side inertia (3.4e-4, 1.6e-4, 1.1e-4 kg m^2).
+        assert!((3000.0..4000.0).contains(&lim[0]), "{lim:?}");
+        let q = home(&model);
+        // A target orientation far from the wrist's: the k_wrist servo alone would ask for
+        // 5 /s x tens of motor rad / 10 ms.
+        let tgt = TargetEstimate {
+            initialised: true,
+            position: kvs.arm().wrist_point(&q, Coordinates::Motor).unwrap(),
+            orientation: UnitQuaternion::from_euler_angles(0.4, 1.2, -0.3),
+            blind: false,
+            stop_approaching: false,
+            ..TargetEstimate::default()
+        };
+        let mut out = KvsReference::default();
+        let mut q_ref = q;
+        let mut peak = [0.0f64; 3];
+        for _ in 0..1000 {
+            kvs.step(0.001, &q_ref, &[0.0; 6], &tgt, &mut out);
+            q_ref[3..].copy_from_slice(&out.q_d[3..]);
+            for j in 0..3 {
+                peak[j] = peak[j].max(out.qdd_d[3 + j].abs());
+            }
+        }
+        for j in 0..3 {
+            assert!(
+                peak[j] <= lim[j] * (1.0 + 1e-9),
+                "J{}: {} > {}",
+                j + 4,
+                peak[j],
+                lim[j]
+            );
+        }
+        assert!(
+            peak[1] > 0.99 * lim[1],
+            "the bound should be reached: {peak:?}"
+        );
+        let bad = JacobianKvsConfig {
+            wrist_torque_share: 1.5,
+            ..JacobianKvsConfig::default()
+        };
+        assert_eq!(
+            JacobianKvs::new(&model, bad).err().unwrap().field,
+            "kvs.jacobian.wrist_torque_share"
+        );
     }
 
     #[test]
