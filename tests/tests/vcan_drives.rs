@@ -280,7 +280,7 @@ fn plant_gets_scaled_signed_clamped_torque() {
             "node {n}: plant got {plant_nm} Nm for {applied} per mille of {rated_nm} Nm"
         );
         assert_eq!(plant_nm.signum(), nm.signum(), "{plant}");
-        // Held for the whole 300 ms window (a few cycles go to the edges of the window).
+        // Held for the whole window of 300 SYNCs (a few go to the edges of the window).
         assert!(num(plant, "rows_at_mode") >= 250.0, "{plant}");
         assert_eq!(num(plant, "applied_while_disabled"), 0.0, "{plant}");
     }

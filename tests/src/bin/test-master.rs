@@ -596,7 +596,10 @@ fn functional(args: &Args) -> Res<()> {
     } else {
         "functional.trace"
     });
-    let child = spawn_drives(args, &[], &trace)?;
+    // SYNC loss after 20 cycles, as the bench runs them: this program does not test SYNC loss,
+    // and the guest stalls for a few ms at times.
+    let loss = ["--sync-loss-cycles".to_string(), "20".to_string()];
+    let child = spawn_drives(args, &loss, &trace)?;
     let mut rig = Rig::new(args)?;
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
     // Invalid SDOs: unknown object, read-only object, unsupported mode, missing sub-index.
@@ -645,8 +648,10 @@ fn functional(args: &Args) -> Res<()> {
             );
         }
     }
+    // 300 SYNCs of bus 0 (300 ms unless the guest stalls).
     rig.record_feedback = true;
-    rig.run_ms(300)?;
+    let s0 = syncs(&rig);
+    rig.run_until("300 SYNCs with torque", 10_000, |r| syncs(r) >= s0 + 300)?;
     rig.record_feedback = false;
     let ev1 = rig.events.len();
     for bus in &mut rig.buses {
