@@ -380,20 +380,24 @@ fn corrupted_dropped_and_delayed_frames_are_counted() {
     let b = section("faults");
     let n1 = line_with(b, "frame_errors", "node", "1");
     let n2 = line_with(b, "frame_errors", "node", "2");
-    // Node 2's TPDO at SYNC 1000 lost its last byte: one undecodable frame.
+    // Counted from the step's start s0 (see test-master): node 2's TPDO at SYNC s0+50 lost
+    // its last byte, one undecodable frame.
     assert_eq!(num(n2, "bad_frames"), 1.0, "{n2}");
-    // Node 1 dropped three frames from SYNC 1100 (TPDOs, or a heartbeat among them); cycles
+    // Node 1 dropped three frames from SYNC s0+150 (TPDOs, or a heartbeat among them); cycles
     // missed for timing reasons in these cycles add to the count.
     let m1 = num(n1, "missed_feedback");
     assert!(m1 >= 2.0, "{n1}");
     assert_eq!(num(n1, "bad_frames"), 0.0, "{n1}");
     // Node 2: the truncated TPDO leaves one cycle without feedback. The 1.5 ms delay from
-    // SYNC 1200 to 1250 is seen through the SYNC counter echo: each of those ~50 TPDOs answers
-    // the SYNC before the last one, so it is stale and its cycle counts as missed.
+    // SYNC s0+250 to s0+300 is seen through the SYNC counter echo: each of those 50 TPDOs
+    // answers the SYNC before the last one, so it is stale and its cycle counts as missed.
+    // Guest stalls make some TPDOs of both drives stale too: node 1 (same bus, no delay)
+    // gives that background.
     let m2 = num(n2, "missed_feedback");
     let s2 = num(n2, "stale_feedback");
+    let s1 = num(n1, "stale_feedback");
     assert!(m2 >= 46.0, "{n2}");
-    assert!((45.0..=60.0).contains(&s2), "{n2}");
+    assert!((40.0..=60.0).contains(&(s2 - s1)), "{n1}\n{n2}");
 }
 
 #[test]
