@@ -506,3 +506,38 @@ fn tracking_ends_at_disarm() {
         "{t:?}"
     );
 }
+
+/// A `summary.json` written before the torque source and per-joint figures existed still loads
+/// (`report compare` against an earlier run), read as the clamped-command source it used.
+#[test]
+fn an_older_summary_json_still_loads() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("run.lcm");
+    write_synthetic(&p);
+    let r = report::write_report(&p, dir.path(), &params()).unwrap();
+    let js = dir.path().join(report::SUMMARY_JSON);
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&js).unwrap()).unwrap();
+    let t = v["torque"].as_object_mut().unwrap();
+    for k in [
+        "source",
+        "worst_excess_percent_per_joint",
+        "over_fraction_per_joint",
+    ] {
+        assert!(t.remove(k).is_some(), "{k}");
+    }
+    for c in v["channels"].as_object_mut().unwrap().values_mut() {
+        c.as_object_mut().unwrap().remove("legacy");
+    }
+    std::fs::write(&js, v.to_string()).unwrap();
+    let old = report::load_metrics(dir.path(), &MetricParams::default()).unwrap();
+    let md = report::summary::compare_markdown("old", &old, "new", &r.metrics);
+    assert!(md.contains("not comparable"), "{md}");
+    let tq = old.torque.unwrap();
+    assert_eq!(tq.source, TorqueSource::JointCommand);
+    assert!(tq.over_fraction_per_joint.is_empty());
+    assert_eq!(
+        tq.commands_over_limit,
+        r.metrics.torque.unwrap().commands_over_limit
+    );
+}

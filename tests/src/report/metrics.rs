@@ -67,13 +67,15 @@ pub struct TrackingMetrics {
 }
 
 /// Which torque the excess over the limits is computed from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum TorqueSource {
     /// `HIL_KVS_REFERENCE.tau_demand`: the RDC torque before the clamp.
     KvsDemand,
     /// `HIL_JOINT_COMMAND.tau_motor`: the clamped command (logs without `tau_demand`), which
-    /// never exceeds limits the controller clamps to.
+    /// never exceeds limits the controller clamps to. The default: what a `summary.json`
+    /// written before the source was recorded used.
+    #[default]
     JointCommand,
 }
 
@@ -94,6 +96,8 @@ impl TorqueSource {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TorqueMetrics {
+    /// (`#[serde(default)]` here and below: older `summary.json` files still load.)
+    #[serde(default)]
     pub source: TorqueSource,
     pub limits_nm: Vec<f64>,
     /// Worst (|tau| - limit) / limit over all steps and joints, 0 when never over [%].
@@ -107,8 +111,10 @@ pub struct TorqueMetrics {
     /// Peak |tau| / limit per joint.
     pub peak_ratio: Vec<f64>,
     /// Worst excess per joint [%].
+    #[serde(default)]
     pub worst_excess_percent_per_joint: Vec<f64>,
     /// Fraction of the steps where the joint was over its limit, per joint [0, 1].
+    #[serde(default)]
     pub over_fraction_per_joint: Vec<f64>,
     /// Worst excess of the measured torque (`HIL_JOINT_STATUS.tau_measured`) [%].
     pub measured_worst_excess_percent: Option<f64>,

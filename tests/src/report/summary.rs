@@ -307,5 +307,16 @@ pub fn compare_markdown(a_name: &str, a: &Metrics, b_name: &str, b: &Metrics) ->
             fmt(d)
         );
     }
+    let source = |m: &Metrics| m.torque.as_ref().map(|t| t.source);
+    if let (Some(sa), Some(sb)) = (source(a), source(b))
+        && sa != sb
+    {
+        let _ = writeln!(
+            s,
+            "\nThe torque excesses are not comparable: A uses {}, B uses {}.",
+            sa.describe(),
+            sb.describe()
+        );
+    }
     s
 }
