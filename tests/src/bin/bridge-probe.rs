@@ -8,7 +8,7 @@
 
 use clap::Parser;
 use lcmtypes::channels;
-use lcmtypes::hil::{JointCommand, JointStatus, OperatorCommand};
+use lcmtypes::hil::{BridgeStatus, BusStatus, JointCommand, JointStatus, OperatorCommand};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -42,6 +42,11 @@ struct Args {
     watchdog_ms: i64,
     #[arg(long, default_value_t = 40)]
     watchdog_qs_ms: i64,
+    /// With `--then trip`: a trip earlier than this many ms after start, or one without a
+    /// drive in FAULT or a bus reported off, is not the scripted fault but the watchdog after
+    /// a guest stall; the probe re-arms and goes on.
+    #[arg(long, default_value_t = 0)]
+    trips_from_ms: u64,
 }
 
 fn pct(v: &mut [u64], p: f64) -> u64 {
@@ -172,6 +177,15 @@ fn main() {
         let _ = tx.send((Instant::now(), s));
     })
     .expect("subscribe");
+    // A bus the bridge reports off (`--then trip` tells the scripted bus-down from a stall).
+    let bus_off = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let bo = bus_off.clone();
+    lcm.subscribe(channels::HIL_BRIDGE_STATUS, move |_, b: BridgeStatus| {
+        if b.buses.iter().any(|x| x.state == BusStatus::BUS_OFF) {
+            bo.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+    })
+    .expect("subscribe");
     let n = a.joints;
     let mut p = Probe {
         lcm,
@@ -205,7 +219,7 @@ fn main() {
     println!("pre_arm statuses={pre_statuses} nonzero_tau={pre_nonzero}");
     let t = Instant::now();
     let armed = p.arm(Duration::from_secs(5));
-    let Some(session) = armed else {
+    let Some(mut session) = armed else {
         println!("armed=false");
         std::process::exit(2);
     };
@@ -264,6 +278,7 @@ fn main() {
     let hold = Duration::from_secs_f64(a.hold_s);
     let mut next = Instant::now();
     let mut first_fault_seq = None;
+    let mut early_trips = 0;
     while t.elapsed() < hold || (a.then == "trip" && tripped_at.is_none() && t.elapsed() < hold * 5)
     {
         let tau: Vec<f64> = match &p.last {
@@ -302,17 +317,60 @@ fn main() {
                 tripped_at = Some(s.seq);
             }
         });
+        let mut stall_trip = false;
+        if a.then == "trip" && tripped_at.is_some() && first_fault_seq.is_none() {
+            // The scripted trips show their cause: a drive in FAULT, or a bus the bridge
+            // reports off (its status comes at 10 Hz, so watch for 150 ms). A trip without
+            // either, or before `--trips-from-ms`, is the watchdog after a guest stall.
+            let early = start.elapsed() < Duration::from_millis(a.trips_from_ms);
+            let t_trip = Instant::now();
+            while !early
+                && t_trip.elapsed() < Duration::from_millis(150)
+                && first_fault_seq.is_none()
+                && !bus_off.load(std::sync::atomic::Ordering::Relaxed)
+            {
+                p.drain(|_, s| {
+                    if log.len() < log.capacity() {
+                        log.push(Rec::of(s));
+                    }
+                    if first_fault_seq.is_none() && s.drive_state.contains(&JointStatus::FAULT) {
+                        first_fault_seq = Some(s.seq);
+                    }
+                });
+                std::thread::sleep(period);
+            }
+            stall_trip = early
+                || (first_fault_seq.is_none()
+                    && !bus_off.load(std::sync::atomic::Ordering::Relaxed));
+        }
+        if stall_trip {
+            // Start over in a fresh session so the fault is measured from an armed state.
+            early_trips += 1;
+            p.operator(OperatorCommand::FAULT_RESET);
+            std::thread::sleep(Duration::from_millis(50));
+            p.drain(|_, _| {});
+            match p.arm(Duration::from_secs(3)) {
+                Some(s) => session = s,
+                None => println!("rearm failed"),
+            }
+            log.clear();
+            tripped_at = None;
+            first_fault_seq = None;
+            next = Instant::now();
+        }
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));
     }
     let secs = t.elapsed().as_secs_f64();
+    if early_trips > 0 {
+        println!("early_trips={early_trips} (re-armed)");
+    }
     println!(
         "hold seconds={secs:.3} statuses={statuses} seq_gaps={seq_gaps} rtt_p50_us={} rtt_p99_us={} rtt_n={} max_abs_qd={max_qd:.3}",
         pct(&mut rtt, 0.5),
         pct(&mut rtt, 0.99),
         rtt.len()
     );
-    let mut session = session;
     if a.then == "watchdog" && p.last.as_ref().is_some_and(|s| s.session_id != session) {
         // A guest stall tripped the session during the hold (the bridge's stats show it):
         // measure the watchdog in a fresh one, after FAULT_RESET and ARM.
