@@ -4,7 +4,6 @@
 //! - [`bridge`]: [`Bridge`], the sans-IO core: one `canopen::master::DriveMaster` per bus,
 //!   joint units and signs, sessions, command checks, watchdog and the cross-bus safety latch.
 //! - [`edge`]: LCM message <-> core struct adapters (pure functions).
-//! - [`udpm`]: LCM udpm datagram header and URL (the binary reads its LCM input itself).
 //! - [`candump`]: frames as `candump -L` log lines, formatted without allocating.
 //!
 //! The `hil-bridge` binary is the only place that opens sockets or reads the clock.
@@ -13,7 +12,6 @@ pub mod bridge;
 pub mod candump;
 pub mod config;
 pub mod edge;
-pub mod udpm;
 
 pub use bridge::{Bridge, Command, Event, Mode, Operator, Trip};
 pub use config::{Config, ConfigError};

@@ -8,7 +8,7 @@
 //! 1. sleeps to the absolute CLOCK_MONOTONIC deadline (`clock_nanosleep(TIMER_ABSTIME)`) and
 //!    reads the clock once;
 //! 2. asks with one `ppoll(0)` which sockets have input, takes all pending LCM datagrams in
-//!    one `recvmmsg` (joint commands and operator requests; see [`hil_bridge::udpm`] for why
+//!    one `recvmmsg` (joint commands and operator requests; see [`lcm::udpm_rx`] for why
 //!    not liblcm) and the CAN frames that came while it slept;
 //! 3. runs [`Bridge::cycle`] and sends each bus's frames (RPDOs, then SYNC) in one `sendmmsg`;
 //! 4. waits with `ppoll` for the TPDOs (one clock read and one `recvmmsg` per readable bus per
@@ -34,10 +34,11 @@ use canopen::master::MasterEvent;
 use canopen::{Frame, Instant};
 use clap::Parser;
 use crossbeam_channel::{Receiver, Sender, bounded};
-use hil_bridge::{Bridge, Config, Event, Operator, candump, edge, udpm};
+use hil_bridge::{Bridge, Config, Event, Operator, candump, edge};
+use lcm::udpm_rx::{RxCounters, UdpmRx, UdpmUrl};
 use lcmtypes::{DecodeError, Message, channels, hil};
 use std::io::Write;
-use std::os::fd::{AsRawFd, FromRawFd, RawFd};
+use std::os::fd::{AsRawFd, RawFd};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
@@ -133,7 +134,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             println!("bus {name}: worst-case load {:.1} %", load * 100.0);
         }
     }
-    let endpoint = udpm::parse_url(&args.lcm_url).context("--lcm-url")?;
+    let endpoint = UdpmUrl::parse(&args.lcm_url).context("--lcm-url")?;
     if args.check {
         return Ok(());
     }
@@ -144,7 +145,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("bus `{}`", b.name))?,
         );
     }
-    let rx = UdpmRx::open(endpoint)
+    let rx = UdpmRx::open(&endpoint, RX_BATCH)
         .with_context(|| format!("LCM receive socket on {}", args.lcm_url))?;
     // Never subscribed (and never asked for its fileno): liblcm then opens no receive socket.
     let publisher =
@@ -237,150 +238,8 @@ fn log_event(e: &Event) {
 
 // ------------------------------------------------------------------ LCM receive socket
 
-/// Datagrams taken per `recvmmsg`.
+/// Datagrams taken per `recvmmsg` of the own socket on the LCM group ([`lcm::udpm_rx`]).
 const RX_BATCH: usize = 16;
-/// Largest datagram kept; a joint command of [`MAX_JOINTS`] is ~200 bytes, larger datagrams
-/// (other channels on the group) are truncated by the kernel and skipped.
-const RX_MTU: usize = 2048;
-
-/// A non-blocking UDP socket joined to the LCM group, as liblcm's own receive socket is set up
-/// (SO_REUSEADDR + SO_REUSEPORT on the group's port, so every process on the host gets a copy).
-struct UdpmRx {
-    sock: std::net::UdpSocket,
-    bufs: Box<[[u8; RX_MTU]; RX_BATCH]>,
-    lens: [usize; RX_BATCH],
-    truncated: u64,
-}
-
-fn os_err(what: &str) -> std::io::Error {
-    let e = std::io::Error::last_os_error();
-    std::io::Error::new(e.kind(), format!("{what}: {e}"))
-}
-
-impl UdpmRx {
-    fn open(ep: udpm::Endpoint) -> std::io::Result<Self> {
-        // SAFETY: plain socket(2); the fd is owned by the UdpSocket below.
-        let fd = unsafe {
-            libc::socket(
-                libc::AF_INET,
-                libc::SOCK_DGRAM | libc::SOCK_NONBLOCK | libc::SOCK_CLOEXEC,
-                0,
-            )
-        };
-        if fd < 0 {
-            return Err(os_err("socket"));
-        }
-        // SAFETY: fd is a fresh socket we own.
-        let sock = unsafe { std::net::UdpSocket::from_raw_fd(fd) };
-        let one: libc::c_int = 1;
-        for (opt, name) in [
-            (libc::SO_REUSEADDR, "SO_REUSEADDR"),
-            (libc::SO_REUSEPORT, "SO_REUSEPORT"),
-        ] {
-            // SAFETY: valid fd and option value of the right size.
-            if unsafe {
-                libc::setsockopt(
-                    fd,
-                    libc::SOL_SOCKET,
-                    opt,
-                    (&one as *const libc::c_int).cast(),
-                    std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-                )
-            } != 0
-            {
-                return Err(os_err(name));
-            }
-        }
-        let addr = libc::sockaddr_in {
-            sin_family: libc::AF_INET as libc::sa_family_t,
-            sin_port: ep.port.to_be(),
-            sin_addr: libc::in_addr {
-                s_addr: libc::INADDR_ANY,
-            },
-            sin_zero: [0; 8],
-        };
-        // SAFETY: valid sockaddr_in of the size given.
-        if unsafe {
-            libc::bind(
-                fd,
-                (&addr as *const libc::sockaddr_in).cast(),
-                std::mem::size_of::<libc::sockaddr_in>() as libc::socklen_t,
-            )
-        } != 0
-        {
-            return Err(os_err(&format!("bind to port {}", ep.port)));
-        }
-        sock.join_multicast_v4(&ep.group, &std::net::Ipv4Addr::UNSPECIFIED)
-            .map_err(|e| std::io::Error::new(e.kind(), format!("joining {}: {e}", ep.group)))?;
-        Ok(UdpmRx {
-            sock,
-            bufs: Box::new([[0; RX_MTU]; RX_BATCH]),
-            lens: [0; RX_BATCH],
-            truncated: 0,
-        })
-    }
-
-    fn fd(&self) -> RawFd {
-        self.sock.as_raw_fd()
-    }
-
-    /// Takes every pending datagram: one `recvmmsg`, more only while batches come back full.
-    fn drain(&mut self, mut on: impl FnMut(&[u8])) -> std::io::Result<usize> {
-        let mut total = 0;
-        loop {
-            let mut iov: [libc::iovec; RX_BATCH] = [libc::iovec {
-                iov_base: std::ptr::null_mut(),
-                iov_len: 0,
-            }; RX_BATCH];
-            for (v, b) in iov.iter_mut().zip(self.bufs.iter_mut()) {
-                v.iov_base = b.as_mut_ptr().cast();
-                v.iov_len = RX_MTU;
-            }
-            // SAFETY: a zeroed mmsghdr is valid (null name and control, no flags).
-            let mut hdr: [libc::mmsghdr; RX_BATCH] = unsafe { std::mem::zeroed() };
-            for (h, v) in hdr.iter_mut().zip(iov.iter_mut()) {
-                h.msg_hdr.msg_iov = v;
-                h.msg_hdr.msg_iovlen = 1;
-            }
-            // SAFETY: every header points at one iovec into self.bufs, alive for the call.
-            let r = unsafe {
-                libc::recvmmsg(
-                    self.fd(),
-                    hdr.as_mut_ptr(),
-                    RX_BATCH as libc::c_uint,
-                    libc::MSG_DONTWAIT,
-                    std::ptr::null_mut(),
-                )
-            };
-            if r < 0 {
-                let e = std::io::Error::last_os_error();
-                return match e.raw_os_error() {
-                    Some(libc::EAGAIN) | Some(libc::EINTR) => Ok(total),
-                    _ => Err(e),
-                };
-            }
-            let k = r as usize;
-            for (len, h) in self.lens.iter_mut().zip(hdr.iter()).take(k) {
-                *len = if h.msg_hdr.msg_flags & libc::MSG_TRUNC != 0 {
-                    0
-                } else {
-                    h.msg_len as usize
-                };
-            }
-            for i in 0..k {
-                if self.lens[i] == 0 {
-                    self.truncated += 1;
-                } else {
-                    on(&self.bufs[i][..self.lens[i]]);
-                }
-            }
-            total += k;
-            if k < RX_BATCH {
-                return Ok(total);
-            }
-        }
-    }
-}
 
 // ------------------------------------------------------------------ candump recorder
 
@@ -542,10 +401,10 @@ struct Stats {
     load_sum: Vec<f64>,
     /// (bus, worst case, mean measured).
     loads: Vec<(String, f64, f64)>,
-    lcm_datagrams: u64,
+    /// The LCM receive socket's counters (datagrams, fragments, bad, kernel overflow).
+    lcm_rx: RxCounters,
     lcm_commands: u64,
     lcm_bad: u64,
-    lcm_truncated: u64,
     publish_errors: u64,
     /// (lines, lost, bytes) of the candump log.
     candump: Option<(u64, u64, u64)>,
@@ -600,11 +459,14 @@ impl std::fmt::Display for Stats {
         }
         writeln!(
             f,
-            "lcm_rx            datagrams {} commands {} undecodable {} truncated {} publish_errors {}",
-            self.lcm_datagrams,
+            "lcm_rx            datagrams {} commands {} undecodable {} not_lcm {} fragments {} \
+             overflow {} publish_errors {}",
+            self.lcm_rx.datagrams,
             self.lcm_commands,
             self.lcm_bad,
-            self.lcm_truncated,
+            self.lcm_rx.bad_magic + self.lcm_rx.truncated + self.lcm_rx.bad_channel,
+            self.lcm_rx.fragments,
+            self.lcm_rx.overflow,
             self.publish_errors
         )?;
         if let Some((lines, lost, bytes)) = self.candump {
@@ -789,14 +651,7 @@ impl Cycle {
     fn receive_lcm(&mut self, bridge: &mut Bridge, io: &mut CycleIo, now: Instant, accept: bool) {
         let Cycle { stats, cmd, op, .. } = self;
         let log = &io.log;
-        let r = io.rx.drain(|d| {
-            stats.lcm_datagrams += 1;
-            let Ok(udpm::Datagram::Message {
-                channel, payload, ..
-            }) = udpm::parse(d)
-            else {
-                return;
-            };
+        let r = io.rx.recv_all(|channel, payload| {
             if !accept {
                 return;
             }
@@ -839,7 +694,7 @@ impl Cycle {
         if r.is_err() {
             self.stats.lcm_bad += 1;
         }
-        self.stats.lcm_truncated = io.rx.truncated;
+        self.stats.lcm_rx = io.rx.counters();
     }
 }
 
@@ -864,7 +719,7 @@ fn cycle_thread(
     let can_fds: Vec<RawFd> = buses.iter().map(|b| b.raw_fd()).collect();
     let mut can_poll = Poller::from_fds(&can_fds);
     let mut all_fds = can_fds.clone();
-    all_fds.push(io.rx.fd());
+    all_fds.push(io.rx.as_raw_fd());
     let mut all_poll = Poller::from_fds(&all_fds);
     let can_mask = (1u64 << nb) - 1;
     let udp_bit = 1u64 << nb;
@@ -882,10 +737,9 @@ fn cycle_thread(
             reports: 0,
             load_sum: vec![0.0; nb],
             loads: Vec::with_capacity(nb),
-            lcm_datagrams: 0,
+            lcm_rx: RxCounters::default(),
             lcm_commands: 0,
             lcm_bad: 0,
-            lcm_truncated: 0,
             publish_errors: 0,
             candump: None,
         },
