@@ -441,8 +441,8 @@ fn heartbeat_loss_is_detected() {
 /// counter echo, arrived before the master sent the next SYNC. After a stall of the guest the
 /// master skips the slots that passed instead of sending a burst (`skipped_slots`;
 /// `on_time_of_slots` counts them as misses). Measured in the UML guest on this 2-core host
-/// while other engineers built and ran guests (session 2, 16 runs): on_time 1.00000 in 11,
-/// 0.9990-0.9998 in 2, and 0.9956-0.9970 in 3 under the heaviest load (load average above 4);
+/// while other engineers built and ran guests (session 2, 20 runs): on_time 1.00000 in 12,
+/// 0.9990-0.9998 in 4, and 0.9956-0.9989 in 4 under the heaviest load (load average above 4);
 /// SYNC->TPDO p50 182-464 µs; 0 to 430 skipped slots from whole-guest stalls of up to 50 ms
 /// (once 953 ms), which come from the host (another guest on the same CPU at the same FIFO
 /// priority) and which no process in the guest can make up for. So the test stays behind
