@@ -378,16 +378,24 @@ fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() 
 }
 
 /// Replays `$1` with Debian's lcm-logplayer while lcm-logger records it into `$2`, in the
-/// caller's network namespace. The logger runs SCHED_FIFO where allowed: on this loaded
-/// 2-core machine a normal-priority logger misses ~1-5 % of a 1 kHz replay in socket-buffer
-/// overflows. Readiness is a handshake, not a sleep: the one-event log `$3` is played until the
-/// logger's file shows it. With `$4` (scripts/lcm-spy.sh) lcm-spy runs under xvfb-run during
+/// caller's network namespace. The logger runs SCHED_FIFO 90 where allowed, with a 4 MiB
+/// socket buffer: on this loaded 2-core machine (other engineers' 1 kHz tests run SCHED_FIFO
+/// too) a normal-priority logger misses ~1-5 % of a 1 kHz replay, and one at FIFO 20 still
+/// lost ~2 % in about one run of five; at FIFO 90 none of the runs tried lost a message.
+/// Readiness is a handshake, not a sleep: the one-event log `$3` is played until the logger's
+/// file shows it. With `$4` (scripts/lcm-spy.sh) lcm-spy runs under xvfb-run during
 /// the replay, output in `$5`; the script fails when it does not find our types or dies.
 const REPLAY_SH: &str = r#"
 set -u
 in="$1"; out="$2"; probe="$3"; spy="${4:-}"; spy_out="${5:-/dev/null}"
-rt=""; if chrt -f 20 true 2>/dev/null; then rt="chrt -f 20"; fi
-$rt lcm-logger -q -f "$out" & logger=$!
+rt=""; if chrt -f 90 true 2>/dev/null; then rt="chrt -f 90"; fi
+# The largest receive buffer the host allows (net.core.rmem_max, 4 MiB here; liblcm's default
+# is the kernel's 208 KiB): bursts of a player that the loaded machine delayed must fit.
+url='udpm://239.255.76.67:7667?ttl=0&recv_buf_size=4194304'
+$rt lcm-logger -q --lcm-url="$url" -f "$out" & logger=$!
+spy_pid=""
+# Whatever happens, nothing outlives the script.
+trap 'kill $logger 2>/dev/null; [ -z "$spy_pid" ] || kill -TERM -$spy_pid 2>/dev/null' EXIT
 i=0
 while [ ! -s "$out" ]; do
   i=$((i + 1)); [ $i -le 300 ] || { echo "lcm-logger never recorded the probe" >&2; exit 1; }
