@@ -10,13 +10,26 @@ PACKAGES=(
   libclang-dev default-jdk-headless pkg-config
   # vcan: User-Mode Linux kernel with can/vcan modules, and the CAN/net tools
   user-mode-linux kmod can-utils iproute2
+  # xvfb-run: the replay test starts lcm-spy headless
+  xvfb xauth
 )
+
+# cantools (PyPI) decodes candump logs with the project's DBC in the vcan tests.
+CANTOOLS_VERSION=45.1.0
+ensure_cantools() {
+  python3 -c "import cantools" 2>/dev/null && return 0
+  echo "setup: installing cantools ${CANTOOLS_VERSION} from PyPI" >&2
+  python3 -m pip install --quiet --disable-pip-version-check "cantools==${CANTOOLS_VERSION}" \
+    || python3 -m pip install --quiet --break-system-packages "cantools==${CANTOOLS_VERSION}" \
+    || echo "setup: cantools not installed; the DBC checks fall back to ids and lengths" >&2
+}
 
 missing=()
 for p in "${PACKAGES[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
 if [ ${#missing[@]} -eq 0 ]; then
+  ensure_cantools
   exit 0
 fi
 
@@ -29,3 +42,4 @@ echo "setup: installing ${missing[*]}" >&2
 export DEBIAN_FRONTEND=noninteractive
 $SUDO apt-get update -qq
 $SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+ensure_cantools
