@@ -437,7 +437,7 @@ fn heartbeat_loss_is_detected() {
     );
 }
 
-/// `on_time`: cycles in which every drive's TPDO, naming that cycle's SYNC by the SYNC
+/// Asserted: `on_time_of_slots` >= 0.999. `on_time`: cycles in which every drive's TPDO, naming that cycle's SYNC by the SYNC
 /// counter echo, arrived before the master sent the next SYNC. After a stall of the guest the
 /// master skips the slots that passed instead of sending a burst (`skipped_slots`;
 /// `on_time_of_slots` counts them as misses). Measured in the UML guest on this 2-core host
@@ -453,12 +453,12 @@ fn every_sync_answered_within_the_cycle() {
     let b = section("timing");
     let l = lines(b, "timing")[0];
     eprintln!("10 s at 1 kHz, 6 drives on 2 buses: {l}");
-    // At most 5 % of the 10 000 slots lost to stalls, and 99.9 % of the SYNCs sent answered.
-    assert!(num(l, "cycles") >= 9_500.0, "{l}");
-    let on_time = num(l, "on_time");
+    // The bus's view: a 1 ms slot whose SYNC was never sent (a stalled master) is a miss too,
+    // so the fraction is over the slots, not over the SYNCs that went out.
+    let on_time = num(l, "on_time_of_slots");
     assert!(
         on_time >= 0.999,
-        "only {:.3} % of cycles had every TPDO within the cycle: {l}",
+        "only {:.3} % of the 1 ms slots had every TPDO within the cycle: {l}",
         on_time * 100.0
     );
     assert!(num(l, "tpdo_latency_p50_us") <= num(l, "p99_us"), "{l}");
