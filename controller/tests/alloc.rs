@@ -1,48 +1,11 @@
-//! No heap allocation in the 1 kHz step: a counting global allocator over thousands of cycles.
+//! No heap allocation in the 1 kHz step: alloc_counter over thousands of cycles.
 //! Only allocations made by the control thread count (the QP worker thread may allocate; it is
 //! not the 1 kHz loop).
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 
 use controller::core::{Controller, ControllerConfig, ControllerInputs, ControllerOutputs, KvsLaw};
 use controller::rdc::RdcConfig;
 use controller::vsdc::CameraMeasurement;
 use nalgebra::Vector3;
-
-struct Counting;
-
-thread_local! {
-    static COUNT_HERE: Cell<bool> = const { Cell::new(false) };
-    // Per thread, so tests running in parallel do not see each other's allocations.
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn bump() {
-    if COUNT_HERE.with(|c| c.get()) {
-        ALLOCS.with(|a| a.set(a.get() + 1));
-    }
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        bump();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        bump();
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 /// Run `cycles` steps of a controller holding still in front of a fixed target seen at 30 Hz;
 /// returns the allocations made by this thread during the steps (after a warm-up second).
@@ -54,7 +17,9 @@ fn count(cfg: ControllerConfig, cycles: i64) -> u64 {
         .unwrap();
     let mut ctl = Controller::new(model, cfg).unwrap();
     let mut out = ControllerOutputs::default();
-    let mut run = |from: i64, to: i64, ctl: &mut Controller| {
+    // Counts only the steps themselves (alloc_counter counts this thread only).
+    let mut run = |from: i64, to: i64, ctl: &mut Controller| -> u64 {
+        let mut allocs = 0;
         for k in from..to {
             let measurement = (k % 33 == 0 && k >= 33).then(|| CameraMeasurement {
                 capture_us: (k - 33) * 1000,
@@ -68,23 +33,18 @@ fn count(cfg: ControllerConfig, cycles: i64) -> u64 {
                 qd: [0.0; 6],
                 measurement,
             };
-            ctl.step(k * 1000, &inp, &mut out);
+            allocs += alloc_counter::count(|| ctl.step(k * 1000, &inp, &mut out));
             // Pretend perfect tracking so the loop exercises the moving-reference paths.
             q = out.reference.q_d;
             if ctl.config().threaded_qp && measurement.is_some() {
                 // Let the worker answer, outside the counted step.
-                let counting = COUNT_HERE.with(|c| c.replace(false));
                 std::thread::sleep(std::time::Duration::from_millis(2));
-                COUNT_HERE.with(|c| c.set(counting));
             }
         }
+        allocs
     };
     run(0, 1000, &mut ctl);
-    ALLOCS.with(|a| a.set(0));
-    COUNT_HERE.with(|c| c.set(true));
-    run(1000, 1000 + cycles, &mut ctl);
-    COUNT_HERE.with(|c| c.set(false));
-    ALLOCS.with(|a| a.get())
+    run(1000, 1000 + cycles, &mut ctl)
 }
 
 fn rdc() -> RdcConfig {
@@ -147,11 +107,7 @@ fn vsdc_with_online_omega_fit_does_not_allocate() {
     };
     run(0, 3000, &mut v);
     let before = v.counters().omega_fits;
-    ALLOCS.with(|a| a.set(0));
-    COUNT_HERE.with(|c| c.set(true));
-    run(3000, 8000, &mut v);
-    COUNT_HERE.with(|c| c.set(false));
-    let n = ALLOCS.with(|a| a.get());
+    let n = alloc_counter::count(|| run(3000, 8000, &mut v));
     let fits = v.counters().omega_fits - before;
     assert!(fits > 100, "only {fits} accepted fits");
     assert_eq!(n, 0, "{n} allocations in 5000 steps with {fits} omega fits");
@@ -160,15 +116,4 @@ fn vsdc_with_online_omega_fit_does_not_allocate() {
         (o[0] - w).abs() < 0.02 * w && (o[1] - w).abs() < 0.02 * w,
         "{o:?}"
     );
-}
-
-#[test]
-fn counter_sees_allocations() {
-    // The harness itself must be able to fail.
-    COUNT_HERE.with(|c| c.set(true));
-    ALLOCS.with(|a| a.set(0));
-    let v: Vec<u8> = Vec::with_capacity(std::hint::black_box(64));
-    COUNT_HERE.with(|c| c.set(false));
-    assert_eq!(v.capacity(), 64);
-    assert!(ALLOCS.with(|a| a.get()) >= 1);
 }

@@ -241,55 +241,6 @@ fn lockstep(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
     Ok(())
 }
 
-/// Counts heap allocations made by the thread that switched counting on (other test threads
-/// allocate freely). Rust allocations only: liblcm's own C buffers are outside it.
-#[cfg(test)]
-mod counting {
-    use std::alloc::{GlobalAlloc, Layout, System};
-    use std::cell::Cell;
-
-    thread_local! {
-        static ON: Cell<bool> = const { Cell::new(false) };
-        static COUNT: Cell<u64> = const { Cell::new(0) };
-    }
-
-    pub struct Counting;
-
-    // SAFETY: forwards to System; only bumps a thread-local counter on the side.
-    unsafe impl GlobalAlloc for Counting {
-        unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-            if ON.with(|o| o.get()) {
-                COUNT.with(|c| c.set(c.get() + 1));
-            }
-            // SAFETY: same layout contract as the caller's.
-            unsafe { System.alloc(l) }
-        }
-        unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-            // SAFETY: p came from System.alloc with l.
-            unsafe { System.dealloc(p, l) }
-        }
-        unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-            if ON.with(|o| o.get()) {
-                COUNT.with(|c| c.set(c.get() + 1));
-            }
-            // SAFETY: p came from System with l.
-            unsafe { System.realloc(p, l, n) }
-        }
-    }
-
-    #[global_allocator]
-    static A: Counting = Counting;
-
-    /// Allocations made by `f` on this thread.
-    pub fn count(f: impl FnOnce()) -> u64 {
-        COUNT.with(|c| c.set(0));
-        ON.with(|o| o.set(true));
-        f();
-        ON.with(|o| o.set(false));
-        COUNT.with(|c| c.get())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use lcmtypes::channels;
@@ -485,7 +436,7 @@ mod tests {
     #[test]
     fn the_counter_counts() {
         assert_eq!(
-            counting::count(|| drop(std::hint::black_box(vec![1u8; 10]))),
+            alloc_counter::count(|| drop(std::hint::black_box(vec![1u8; 10]))),
             1
         );
     }
@@ -560,7 +511,7 @@ mod tests {
             }
         };
         run(&mut lcm, &mut node, 0, 500);
-        let n = counting::count(|| run(&mut lcm, &mut node, 500, 5500));
+        let n = alloc_counter::count(|| run(&mut lcm, &mut node, 500, 5500));
         let c = node.counters();
         // Over udpm a datagram may land a cycle late: then that cycle reuses the last status.
         assert!(c.running >= 5490, "{c:?}");
