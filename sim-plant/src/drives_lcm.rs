@@ -17,7 +17,7 @@ use crossbeam_channel::{Receiver, Sender, TrySendError};
 use lcm::Lcm;
 use lcmtypes::channels;
 use lcmtypes::hil::{CameraMeasurement as CameraMsg, OperatorCommand, TargetTruth};
-use sim_plant::camera::MeasurementKind;
+use sim_plant::edge;
 use sim_plant::sim::Simulation;
 
 /// Channel of the fault-injection messages (not one of `lcmtypes::channels`: only the virtual
@@ -54,21 +54,7 @@ impl CellPublisher {
     /// of the state now (call once per simulation step).
     pub fn publish(&mut self, sim: &mut Simulation, lcm: &mut Lcm) -> lcm::Result<()> {
         while let Some(m) = sim.poll_camera() {
-            let c = &mut self.camera;
-            c.capture_utime = m.capture_utime;
-            c.publish_utime = m.publish_utime;
-            c.seq = m.seq;
-            c.valid = m.valid;
-            c.kind = match m.kind {
-                MeasurementKind::StereoPose => CameraMsg::STEREO_POSE,
-                MeasurementKind::PsdPoint => CameraMsg::PSD_POINT,
-            };
-            c.position = m.position.into();
-            let q = m.orientation.quaternion();
-            c.orientation = [q.w, q.i, q.j, q.k];
-            c.image_point = m.image_point;
-            c.position_sigma = m.position_sigma;
-            c.orientation_sigma = m.orientation_sigma;
+            edge::fill_camera(&mut self.camera, &m);
             lcm.publish(channels::HIL_CAMERA, &self.camera)?;
             self.published.0 += 1;
         }
@@ -76,17 +62,8 @@ impl CellPublisher {
         if self.truth_every > 1 && (self.calls - 1) % self.truth_every as u64 != 0 {
             return Ok(());
         }
-        let tr = sim.truth();
-        let t = &mut self.truth;
-        t.utime = sim.now_us();
-        t.seq = self.truth_seq;
+        edge::fill_truth(&mut self.truth, sim, self.truth_seq);
         self.truth_seq += 1;
-        t.position = tr.pose.translation.vector.into();
-        t.velocity = tr.linear_velocity.into();
-        t.acceleration = tr.linear_acceleration.into();
-        let q = tr.pose.rotation.quaternion();
-        t.orientation = [q.w, q.i, q.j, q.k];
-        t.angular_velocity = tr.angular_velocity.into();
         lcm.publish(channels::HIL_TARGET_TRUTH, &self.truth)?;
         self.published.1 += 1;
         Ok(())

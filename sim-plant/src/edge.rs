@@ -13,7 +13,7 @@ use lcmtypes::hil::{
     CameraMeasurement as CameraMsg, JointCommand, JointStatus, OperatorCommand, TargetTruth,
 };
 
-use crate::camera::MeasurementKind;
+use crate::camera::{CameraMeasurement, MeasurementKind};
 use crate::sim::{CommandIn, CommandOutcome, Operator, Simulation};
 
 /// Most joints a command may carry through the fixed-size inbox.
@@ -244,35 +244,44 @@ impl PlantNode {
 
     fn publish_camera_and_truth(&mut self, lcm: &mut Lcm) -> lcm::Result<()> {
         while let Some(m) = self.sim.poll_camera() {
-            let c = &mut self.camera;
-            c.capture_utime = m.capture_utime;
-            c.publish_utime = m.publish_utime;
-            c.seq = m.seq;
-            c.valid = m.valid;
-            c.kind = match m.kind {
-                MeasurementKind::StereoPose => CameraMsg::STEREO_POSE,
-                MeasurementKind::PsdPoint => CameraMsg::PSD_POINT,
-            };
-            c.position = m.position.into();
-            let q = m.orientation.quaternion();
-            c.orientation = [q.w, q.i, q.j, q.k];
-            c.image_point = m.image_point;
-            c.position_sigma = m.position_sigma;
-            c.orientation_sigma = m.orientation_sigma;
+            fill_camera(&mut self.camera, &m);
             lcm.publish(channels::HIL_CAMERA, &self.camera)?;
         }
 
-        let tr = self.sim.truth();
-        let t = &mut self.truth;
-        t.utime = self.sim.now_us();
-        t.seq = self.truth_seq;
+        fill_truth(&mut self.truth, &self.sim, self.truth_seq);
         self.truth_seq += 1;
-        t.position = tr.pose.translation.vector.into();
-        t.velocity = tr.linear_velocity.into();
-        t.acceleration = tr.linear_acceleration.into();
-        let q = tr.pose.rotation.quaternion();
-        t.orientation = [q.w, q.i, q.j, q.k];
-        t.angular_velocity = tr.angular_velocity.into();
         lcm.publish(channels::HIL_TARGET_TRUTH, &self.truth)
     }
+}
+
+/// Fills every field of the reused `HIL_CAMERA` message from a simulated measurement (shared
+/// by this edge and the virtual drives, so both topologies publish the same camera stream).
+pub fn fill_camera(c: &mut CameraMsg, m: &CameraMeasurement) {
+    c.capture_utime = m.capture_utime;
+    c.publish_utime = m.publish_utime;
+    c.seq = m.seq;
+    c.valid = m.valid;
+    c.kind = match m.kind {
+        MeasurementKind::StereoPose => CameraMsg::STEREO_POSE,
+        MeasurementKind::PsdPoint => CameraMsg::PSD_POINT,
+    };
+    c.position = m.position.into();
+    let q = m.orientation.quaternion();
+    c.orientation = [q.w, q.i, q.j, q.k];
+    c.image_point = m.image_point;
+    c.position_sigma = m.position_sigma;
+    c.orientation_sigma = m.orientation_sigma;
+}
+
+/// Fills the reused `HIL_TARGET_TRUTH` message with the target of `sim` now, numbered `seq`.
+pub fn fill_truth(t: &mut TargetTruth, sim: &Simulation, seq: i64) {
+    let tr = sim.truth();
+    t.utime = sim.now_us();
+    t.seq = seq;
+    t.position = tr.pose.translation.vector.into();
+    t.velocity = tr.linear_velocity.into();
+    t.acceleration = tr.linear_acceleration.into();
+    let q = tr.pose.rotation.quaternion();
+    t.orientation = [q.w, q.i, q.j, q.k];
+    t.angular_velocity = tr.angular_velocity.into();
 }
