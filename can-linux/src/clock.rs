@@ -1,56 +1,25 @@
-//! The OS clock for binaries: CLOCK_MONOTONIC, absolute sleeps, real-time scheduling.
+//! The OS clock for binaries: `rt_clock` (CLOCK_MONOTONIC, absolute sleeps, SCHED_FIFO, memory
+//! locking) re-exported under the path hil-bridge and the test programs use, plus the
+//! protocol-core [`Instant`] view of the clock.
 
 use std::io;
 
 use canopen::Instant;
 
-/// CLOCK_MONOTONIC in nanoseconds.
-pub fn now_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid pointer; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+pub use rt_clock::{
+    MemoryLock, Realtime, lock_memory, make_realtime, now_ns, set_fifo, sleep_until_ns,
+};
 
 /// CLOCK_MONOTONIC as a protocol-core [`Instant`] (µs since boot).
 pub fn now() -> Instant {
     Instant::from_micros(now_ns() / 1000)
 }
 
-/// Sleeps until CLOCK_MONOTONIC reaches `t_ns` (absolute, so lateness does not accumulate).
-pub fn sleep_until_ns(t_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
-    };
-    // SAFETY: valid timespec; retried on EINTR.
-    while unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        )
-    } == libc::EINTR
-    {}
-}
-
-/// Puts the calling thread under SCHED_FIFO at `priority` (1..=99) and locks memory.
-/// Needs root or CAP_SYS_NICE; the caller decides whether a failure is fatal.
+/// [`make_realtime`] as one result: the first step that failed (SCHED_FIFO, mlockall or a
+/// mallopt tunable), named in the error. For callers that log one line or stop on it; use
+/// [`make_realtime`] to see every step.
 pub fn set_realtime(priority: i32) -> io::Result<()> {
-    let p = libc::sched_param {
-        sched_priority: priority,
-    };
-    // SAFETY: valid sched_param; 0 = the calling thread.
-    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } != 0 {
-        return Err(io::Error::last_os_error());
-    }
-    // SAFETY: no pointers; failure only means pages may fault later.
-    unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-    Ok(())
+    make_realtime(priority).into_result()
 }
 
 #[cfg(test)]
@@ -58,11 +27,21 @@ mod tests {
     use super::*;
 
     #[test]
-    fn monotonic_and_sleep_reaches_deadline() {
+    fn instant_view_is_the_same_clock_in_microseconds() {
         let t0 = now_ns();
         sleep_until_ns(t0 + 200_000);
         let t1 = now_ns();
         assert!(t1 >= t0 + 200_000, "woke {} ns early", t0 + 200_000 - t1);
-        assert!(now().as_micros() >= t1 / 1000);
+        let i = now();
+        assert!(i.as_micros() >= t1 / 1000);
+        assert!(i.as_micros() <= now_ns() / 1000);
+    }
+
+    #[test]
+    fn set_realtime_names_the_failed_step() {
+        let e = set_realtime(0).unwrap_err();
+        assert!(e.to_string().starts_with("SCHED_FIFO 0: "), "{e}");
+        // SAFETY: set_realtime(0) still locked memory; undo it for the rest of the binary.
+        unsafe { libc::munlockall() };
     }
 }

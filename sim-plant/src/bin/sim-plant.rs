@@ -43,26 +43,6 @@ struct Args {
     rt_priority: Option<i32>,
 }
 
-/// SCHED_FIFO and mlockall for the pacing thread.
-fn make_realtime(priority: i32) -> anyhow::Result<()> {
-    let p = libc::sched_param {
-        sched_priority: priority.clamp(1, 99),
-    };
-    // SAFETY: plain syscalls on the calling thread with valid arguments.
-    unsafe {
-        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
-            anyhow::bail!(
-                "sched_setscheduler(SCHED_FIFO, {priority}): {}",
-                std::io::Error::last_os_error()
-            );
-        }
-        if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) != 0 {
-            anyhow::bail!("mlockall: {}", std::io::Error::last_os_error());
-        }
-    }
-    Ok(())
-}
-
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     let scenario = Scenario::load(&args.scenario)?;
@@ -84,7 +64,13 @@ fn main() -> anyhow::Result<()> {
         args.url
     );
     if let (Mode::Realtime, Some(p)) = (args.mode, args.rt_priority) {
-        make_realtime(p)?;
+        // SCHED_FIFO was asked for, so its refusal stops the run; a memory-lock shortfall only
+        // means pages may fault in the loop, and the line says which step failed.
+        let rt = rt_clock::make_realtime(p);
+        eprintln!("sim-plant: {rt}");
+        if let Err(e) = rt.fifo {
+            anyhow::bail!("SCHED_FIFO priority {p}: {e}");
+        }
     }
     match args.mode {
         Mode::Realtime => realtime(&mut lcm, &mut node, steps)?,
@@ -106,35 +92,8 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn monotonic_ns() -> i64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
-}
-
-fn sleep_until_ns(t: i64) {
-    let ts = libc::timespec {
-        tv_sec: t / 1_000_000_000,
-        tv_nsec: t % 1_000_000_000,
-    };
-    // SAFETY: valid timespec; absolute sleep on CLOCK_MONOTONIC, retried on EINTR.
-    while unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        )
-    } == libc::EINTR
-    {}
-}
-
 /// Lateness statistics of the wake-ups, in microseconds.
-fn report(lateness_ns: &mut [i64], overruns: u64) {
+fn report(lateness_ns: &mut [u64], overruns: u64) {
     if lateness_ns.is_empty() {
         return;
     }
@@ -152,17 +111,17 @@ fn report(lateness_ns: &mut [i64], overruns: u64) {
 }
 
 fn realtime(lcm: &mut lcm::Lcm, node: &mut PlantNode, steps: u64) -> anyhow::Result<()> {
-    const PERIOD_NS: i64 = 1_000_000;
+    const PERIOD_NS: u64 = 1_000_000;
     // Keep at most 10 min of samples; longer runs report the first 10 min.
     let mut lateness = Vec::with_capacity(steps.min(600_000) as usize);
     let mut overruns = 0u64;
-    let mut deadline = monotonic_ns();
+    let mut deadline = rt_clock::now_ns();
     node.publish(lcm)?;
     let mut k = 0u64;
     while k < steps {
         deadline += PERIOD_NS;
-        sleep_until_ns(deadline);
-        let late = monotonic_ns() - deadline;
+        rt_clock::sleep_until_ns(deadline);
+        let late = rt_clock::now_ns().saturating_sub(deadline);
         if late > PERIOD_NS {
             overruns += 1;
         }

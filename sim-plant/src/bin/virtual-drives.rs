@@ -280,7 +280,13 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
         }
     }
     if let Some(p) = args.rt_priority {
-        clock::set_realtime(p).with_context(|| format!("SCHED_FIFO priority {p}"))?;
+        // A refused SCHED_FIFO stops the run (the timing tests need it); a memory-lock
+        // shortfall is reported and the run goes on.
+        let rt = clock::make_realtime(p);
+        eprintln!("virtual-drives: {rt}");
+        if let Err(e) = rt.fifo {
+            bail!("SCHED_FIFO priority {p}: {e}");
+        }
     }
     let steps = args
         .duration_s
