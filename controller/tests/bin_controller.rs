@@ -17,37 +17,11 @@ use sim_plant::edge::PlantNode;
 use sim_plant::scenario::Scenario;
 use sim_plant::sim::{Operator, Simulation};
 
-const NETNS_ENV: &str = "CONTROLLER_BIN_TEST_NETNS";
 /// A non-default group/port, so even a leaked packet could not reach a real LCM network.
 const URL: &str = "udpm://239.255.76.98:7698?ttl=0";
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn in_netns(test: &str) -> bool {
-    std::env::var(NETNS_ENV).is_ok_and(|v| v == test)
-}
-
-/// Re-runs `test` of this binary under `unshare -n` with `lo` up and a multicast route.
-fn run_in_netns(test: &str) {
-    let exe = std::env::current_exe().expect("test binary path");
-    let script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"";
-    let out = Command::new("unshare")
-        .args(["-n", "--", "sh", "-c", script, "sh"])
-        .arg(&exe)
-        .args([test, "--exact", "--nocapture", "--test-threads=1"])
-        .env(NETNS_ENV, test)
-        .output()
-        .expect("spawn unshare (needs util-linux and root)");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success() && stdout.contains("1 passed"),
-        "inner run of `{test}` under `unshare -n` failed ({}); needs root\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
-        out.status
-    );
-    println!("{stdout}");
 }
 
 fn spawn_controller(cfg: &Path, mode: &str, seconds: f64) -> Child {
@@ -183,10 +157,7 @@ fn swinging_scenario() -> Scenario {
 
 #[test]
 fn lockstep_against_sim_plant_converges_within_torque_limits() {
-    const T: &str = "lockstep_against_sim_plant_converges_within_torque_limits";
-    if !in_netns(T) {
-        return run_in_netns(T);
-    }
+    netns_reexec::reexec!("lockstep_against_sim_plant_converges_within_torque_limits");
     lockstep_converges("m16ib_jacobian.toml", false, 3.0);
 }
 
@@ -194,10 +165,7 @@ fn lockstep_against_sim_plant_converges_within_torque_limits() {
 /// debug-build solve time cannot make plans late.
 #[test]
 fn lockstep_constrained_optimal_converges() {
-    const T: &str = "lockstep_constrained_optimal_converges";
-    if !in_netns(T) {
-        return run_in_netns(T);
-    }
+    netns_reexec::reexec!("lockstep_constrained_optimal_converges");
     lockstep_converges("m16ib_constrained.toml", true, 3.0);
 }
 
@@ -372,10 +340,7 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
 /// started at a 25 % low omega and fitting it online, against constant acceleration.
 #[test]
 fn lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing() {
-    const T: &str = "lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing";
-    if !in_netns(T) {
-        return run_in_netns(T);
-    }
+    netns_reexec::reexec!("lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing");
     let ca = lockstep_converges("m16ib_jacobian.toml", false, 6.0);
     let osc = lockstep_converges("m16ib_jacobian_oscillator.toml", false, 6.0);
     println!("lockstep tracking: constant acceleration {ca:?}, oscillator + omega fit {osc:?}");
@@ -396,10 +361,7 @@ fn lockstep_oscillator_vsdc_with_omega_fit_tracks_the_swing() {
 /// sim-plant's PSD beacon in lockstep (QP inline, as in the 6-DOF optimal test).
 #[test]
 fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
-    const T: &str = "lockstep_planar_2dof_follows_the_beacon_within_torque_limits";
-    if !in_netns(T) {
-        return run_in_netns(T);
-    }
+    netns_reexec::reexec!("lockstep_planar_2dof_follows_the_beacon_within_torque_limits");
     const SECONDS: f64 = 3.0;
     let steps = (SECONDS * 1e3) as usize;
     let dir = tempfile::tempdir().unwrap();
@@ -589,10 +551,7 @@ fn status(seq: i64, session: i64) -> JointStatus {
 
 #[test]
 fn stale_status_gives_zero_torque() {
-    const T: &str = "stale_status_gives_zero_torque";
-    if !in_netns(T) {
-        return run_in_netns(T);
-    }
+    netns_reexec::reexec!("stale_status_gives_zero_torque");
     let cfg = root().join("controller/configs/m16ib_jacobian.toml");
     let mut lcm = Lcm::open(URL).unwrap();
     let seen: Arc<Mutex<Vec<JointCommand>>> = Arc::default();

@@ -4,11 +4,12 @@
 
 mod common;
 
-use common::{Sample, in_netns, joint_status, record_utimes, require_tool, run_in_netns};
+use common::{Sample, joint_status, record_utimes, require_tool};
 use lcm::Lcm;
 use lcm::log::LogReader;
 use lcmtypes::channels::HIL_JOINT_STATUS;
 use lcmtypes::hil::{JointCommand, JointStatus};
+use netns_reexec::reexec;
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -47,9 +48,7 @@ fn udp_datagrams_read() -> u64 {
 
 #[test]
 fn udpm_typed_round_trip_between_two_handles() {
-    if !in_netns("udpm_typed_round_trip_between_two_handles") {
-        return run_in_netns("udpm_typed_round_trip_between_two_handles");
-    }
+    reexec!("udpm_typed_round_trip_between_two_handles");
     let mut publisher = Lcm::open(URL).unwrap();
     let mut subscriber = Lcm::open(URL).unwrap();
     let got: Arc<Mutex<Vec<JointStatus>>> = Arc::default();
@@ -94,9 +93,7 @@ fn udpm_typed_round_trip_between_two_handles() {
 
 #[test]
 fn udpm_queue_capacity_drops_new_messages_while_full() {
-    if !in_netns("udpm_queue_capacity_drops_new_messages_while_full") {
-        return run_in_netns("udpm_queue_capacity_drops_new_messages_while_full");
-    }
+    reexec!("udpm_queue_capacity_drops_new_messages_while_full");
     let mut lcm = Lcm::open(URL).unwrap();
     let (id, got) = record_utimes(&mut lcm, "CAP");
     lcm.set_queue_capacity(id, 2).unwrap();
@@ -237,10 +234,10 @@ fn wait_logged(
 
 #[test]
 fn lcm_logger_records_rust_publishes() {
-    if !in_netns("lcm_logger_records_rust_publishes") {
+    if !netns_reexec::in_netns("lcm_logger_records_rust_publishes") {
         require_tool("lcm-logger");
-        return run_in_netns("lcm_logger_records_rust_publishes");
     }
+    reexec!("lcm_logger_records_rust_publishes");
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("run.lcmlog");
     let watch = DirWatch::new(dir.path());

@@ -3,22 +3,14 @@
 
 mod common;
 
-use common::{Sample, in_netns, run_in_netns};
+use common::Sample;
 use lcm::Lcm;
 use lcm::udpm_rx::{Datagram, RxCounters, UdpmRx, UdpmUrl};
+use netns_reexec::reexec;
 use std::time::{Duration, Instant};
 
 /// A non-default group/port, so even a leaked packet could not reach a real LCM network.
 const URL: &str = "udpm://239.255.76.96:7696?ttl=0";
-
-/// Runs the rest of the test in a private network namespace, by re-executing this binary.
-macro_rules! netns {
-    ($test:literal) => {
-        if !in_netns($test) {
-            return run_in_netns($test);
-        }
-    };
-}
 
 /// A generous bound on a loaded machine for any wait; every wait ends at its event.
 const DEADLINE: Duration = Duration::from_secs(10);
@@ -50,7 +42,7 @@ fn collect_until(rx: &mut UdpmRx, end: &str) -> Vec<(String, Vec<u8>)> {
 
 #[test]
 fn receives_exactly_what_liblcm_publishes() {
-    netns!("receives_exactly_what_liblcm_publishes");
+    reexec!("receives_exactly_what_liblcm_publishes");
     // 4 slots, so 50 messages take several full batches.
     let mut rx = open(URL, 4);
     let mut lcm = Lcm::open(URL).unwrap();
@@ -77,7 +69,7 @@ fn receives_exactly_what_liblcm_publishes() {
 
 #[test]
 fn seq_numbers_are_liblcms() {
-    netns!("seq_numbers_are_liblcms");
+    reexec!("seq_numbers_are_liblcms");
     let mut rx = open(URL, 8);
     let mut lcm = Lcm::open(URL).unwrap();
     for _ in 0..3 {
@@ -101,7 +93,7 @@ fn seq_numbers_are_liblcms() {
 
 #[test]
 fn a_message_too_large_for_one_datagram_is_counted_as_fragments() {
-    netns!("a_message_too_large_for_one_datagram_is_counted_as_fragments");
+    reexec!("a_message_too_large_for_one_datagram_is_counted_as_fragments");
     let mut rx = open(URL, 8);
     let mut lcm = Lcm::open(URL).unwrap();
     // Above liblcm's 65,499-byte short message: two LC03 fragments.
@@ -143,7 +135,7 @@ fn a_message_too_large_for_one_datagram_is_counted_as_fragments() {
 
 #[test]
 fn own_publishes_come_back_and_filter_by_channel() {
-    netns!("own_publishes_come_back_and_filter_by_channel");
+    reexec!("own_publishes_come_back_and_filter_by_channel");
     // This process publishes OWN and reads PEER, as the controller publishes commands and
     // reads statuses; multicast loop hands it its own datagrams as well.
     let mut rx = open(URL, 16);
@@ -165,7 +157,7 @@ fn own_publishes_come_back_and_filter_by_channel() {
 
 #[test]
 fn coexists_with_a_liblcm_subscriber_on_the_group() {
-    netns!("coexists_with_a_liblcm_subscriber_on_the_group");
+    reexec!("coexists_with_a_liblcm_subscriber_on_the_group");
     // Both sockets bind the group's port (SO_REUSEADDR) and both get every datagram.
     let mut sub = Lcm::open(URL).unwrap();
     let (_, got) = common::record_utimes(&mut sub, "SAMPLE");
@@ -199,7 +191,7 @@ fn coexists_with_a_liblcm_subscriber_on_the_group() {
 
 #[test]
 fn kernel_drops_on_a_full_socket_are_counted_as_overflow() {
-    netns!("kernel_drops_on_a_full_socket_are_counted_as_overflow");
+    reexec!("kernel_drops_on_a_full_socket_are_counted_as_overflow");
     // The smallest receive buffer the kernel allows (a few kB): 200 datagrams of 1 kB sent
     // without reading cannot all fit.
     let mut rx = open(&format!("{URL}&recv_buf_size=1"), 32);
@@ -220,7 +212,7 @@ fn kernel_drops_on_a_full_socket_are_counted_as_overflow() {
 
 #[test]
 fn receiving_does_not_allocate() {
-    netns!("receiving_does_not_allocate");
+    reexec!("receiving_does_not_allocate");
     let mut rx = open(URL, 4);
     let mut lcm = Lcm::open(URL).unwrap();
     let payload = [3u8; 300];

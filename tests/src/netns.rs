@@ -6,6 +6,8 @@
 //! interface, so nothing can leave the machine, and tests running in parallel in different
 //! namespaces cannot hear each other.
 //!
+//! The namespace set-up is `netns_reexec`'s, the one the udpm tests that re-run themselves use.
+//!
 //! [`command`] gives the same thing as a [`std::process::Command`] for callers that want to
 //! drive the child themselves (stream its output, send it signals).
 //!
@@ -25,17 +27,8 @@ use crate::shell::{BASE_ENV, run_lines};
 use crate::{Cmd, Error, Output, Result};
 
 /// Shell lines that give a fresh namespace working loopback multicast.
-pub(crate) const LO_MULTICAST_SETUP: &str = "ip link set lo up && ip route add 224.0.0.0/4 dev lo";
-
-fn unshare() -> Command {
-    let mut c = Command::new("unshare");
-    c.arg("--net");
-    // SAFETY: getuid has no failure mode.
-    if unsafe { libc::getuid() } != 0 {
-        c.arg("--map-root-user");
-    }
-    c
-}
+pub(crate) use netns_reexec::LO_MULTICAST_SETUP;
+use netns_reexec::unshare;
 
 /// Runs `cmd` in a fresh network namespace; the namespace and every process are gone when it
 /// returns. A `cmd` still running at `timeout` is killed and gives [`Error::Timeout`].

@@ -1,9 +1,8 @@
-//! Shared test helpers: hand-written message types, the network-namespace re-exec and the
-//! checks every written log must pass.
+//! Shared test helpers: hand-written message types, the tool check and the checks every
+//! written log must pass. (The network-namespace re-exec is `netns_reexec`.)
 #![allow(dead_code)]
 
 use lcmtypes::{DecodeError, EncodeError, Message};
-use std::process::Command;
 use std::sync::{Arc, Mutex};
 
 /// A small hand-encoded message (`int64 utime; int32 n; double values[n];`), standing in for
@@ -160,14 +159,6 @@ impl Message for Other {
     }
 }
 
-/// Env var telling a re-executed test binary that it runs inside the private namespace.
-pub const NETNS_ENV: &str = "LCM_TEST_IN_NETNS";
-
-/// True inside the namespace created by [`run_in_netns`] for `test`.
-pub fn in_netns(test: &str) -> bool {
-    std::env::var(NETNS_ENV).is_ok_and(|v| v == test)
-}
-
 /// Panics with the set-up hint when a required tool is missing (tests never skip silently).
 pub fn require_tool(tool: &str) {
     let found = std::env::var_os("PATH")
@@ -176,35 +167,6 @@ pub fn require_tool(tool: &str) {
     assert!(
         found,
         "`{tool}` not found on PATH: run scripts/setup.sh (as root) to install it"
-    );
-}
-
-/// Re-runs the test `test` of this binary under `unshare -n` (a fresh network namespace with
-/// only `lo`), after `ip link set lo up` and a multicast route on `lo`, and asserts it passed.
-/// Never touches the machine's real interfaces.
-pub fn run_in_netns(test: &str) {
-    require_tool("unshare");
-    require_tool("ip");
-    let exe = std::env::current_exe().expect("test binary path");
-    let script = "ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec \"$@\"";
-    let out = Command::new("unshare")
-        .args(["-n", "--", "sh", "-c", script, "sh"])
-        .arg(&exe)
-        .args([test, "--exact", "--nocapture", "--test-threads=1"])
-        .env(NETNS_ENV, test)
-        .output()
-        .expect("spawn unshare");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        out.status.success(),
-        "inner run of `{test}` under `unshare -n` failed ({}); needs root (run scripts/setup.sh for \
-         unshare/ip)\n--- stdout\n{stdout}\n--- stderr\n{stderr}",
-        out.status
-    );
-    assert!(
-        stdout.contains("1 passed"),
-        "inner run of `{test}` did not run the test:\n{stdout}"
     );
 }
 
