@@ -1,4 +1,6 @@
-//! Encode and decode of a 6-joint `hil.joint_status`, the 1 kHz message.
+//! Encode and decode of a 6-joint `hil.joint_status`, the 1 kHz message, as the 1 kHz paths
+//! do them: encode into a reused buffer, decode fresh or `decode_into` a kept value (the
+//! only codec bench: the `lcm` binding adds no codec of its own).
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use lcmtypes::{Message, hil::JointStatus};
