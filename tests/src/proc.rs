@@ -70,7 +70,8 @@ pub(crate) fn set_fifo(cmd: &mut Command, priority: u8) {
 /// cross-CPU IPI, a hypervisor exit; on one CPU a guest syscall costs ~8 us instead of ~22 us
 /// (measured with a getppid loop in the guest). Concurrent guests take CPUs from the last
 /// allowed one downwards, so two guests do not share one CPU when the host has two.
-pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
+/// Returns the CPU chosen, `None` when the affinity could not be read (then `cmd` is unchanged).
+pub(crate) fn pin_to_one_cpu(cmd: &mut Command) -> Option<usize> {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
     // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity only writes into it.
     let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
@@ -79,15 +80,13 @@ pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
         unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) }
             == 0;
     if !ok {
-        return;
+        return None;
     }
     let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
         // SAFETY: `c` is below CPU_SETSIZE.
         .filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) })
         .collect();
-    let Some(n) = std::num::NonZeroUsize::new(cpus.len()) else {
-        return;
-    };
+    let n = std::num::NonZeroUsize::new(cpus.len())?;
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % n.get();
     let cpu = cpus[cpus.len() - 1 - k];
     // SAFETY: as above.
@@ -104,6 +103,21 @@ pub(crate) fn pin_to_one_cpu(cmd: &mut Command) {
             }
         });
     }
+    Some(cpu)
+}
+
+/// Steal time of `cpu` (all CPUs for `None`) from /proc/stat: time the hypervisor ran
+/// something else while this VM's vCPU wanted to run. `None` where /proc/stat lacks it.
+pub(crate) fn steal_time(cpu: Option<usize>) -> Option<Duration> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let name = cpu.map_or_else(|| "cpu".to_string(), |c| format!("cpu{c}"));
+    let line = stat
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(name.as_str()))?;
+    let ticks: u64 = line.split_whitespace().nth(8)?.parse().ok()?;
+    // SAFETY: sysconf has no failure mode for a known name but -1, handled below.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| Duration::from_secs_f64(ticks as f64 / hz as f64))
 }
 
 /// Spawns `cmd` in a new process group and waits at most `timeout` for it.

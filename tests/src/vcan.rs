@@ -65,7 +65,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::netns::LO_MULTICAST_SETUP;
-use crate::proc::{Ended, pin_to_one_cpu, run_with_timeout, set_fifo};
+use crate::proc::{Ended, pin_to_one_cpu, run_with_timeout, set_fifo, steal_time};
 use crate::rundir::RunDir;
 use crate::shell::{quote, run_lines};
 use crate::{Cmd, Error, Output, Result};
@@ -139,6 +139,10 @@ pub struct RunTimes {
     pub setup: Option<Duration>,
     /// From start to the backend's exit.
     pub total: Duration,
+    /// CPU time the hypervisor stole during the run: from the guest's one host CPU (UML), from
+    /// all CPUs (native). A 1 kHz loop cannot be on time while its CPU is stolen, so timing
+    /// tests report this next to their figures. `None` where /proc/stat has no steal field.
+    pub steal: Option<Duration>,
 }
 
 #[derive(Debug)]
@@ -421,6 +425,9 @@ impl VcanEnv {
         };
         let wall0 = SystemTime::now();
         let t0 = Instant::now();
+        // The CPU whose steal counts: the guest's (set when it is pinned), else all of them.
+        let mut steal_cpu = None;
+        let mut steal0 = steal_time(None);
         let (ended, env, log) = match &self.kind {
             Kind::Native => {
                 let script = self.script(&dir, cmd, &cwd, None, &[]);
@@ -484,7 +491,10 @@ impl VcanEnv {
                 if let Some((_, so)) = shim {
                     c.env("LD_PRELOAD", so);
                 }
-                pin_to_one_cpu(&mut c);
+                steal_cpu = pin_to_one_cpu(&mut c);
+                if steal_cpu.is_some() {
+                    steal0 = steal_time(steal_cpu);
+                }
                 if let Some(p) = self.opts.rt_priority {
                     set_fifo(&mut c, p);
                 }
@@ -494,6 +504,9 @@ impl VcanEnv {
             }
         };
         let total = t0.elapsed();
+        let steal = steal0
+            .zip(steal_time(steal_cpu))
+            .map(|(a, b)| b.saturating_sub(a));
         if let Ended::TimedOut = ended {
             return Err(dir.keep_timeout(env, self.opts.timeout));
         }
@@ -507,7 +520,14 @@ impl VcanEnv {
         // Say what the guest script saw, next to the kernel's view.
         let guest = (log != "guest.log").then(|| dir.tail("guest.log", 2000));
         match dir.collect(env, log) {
-            Ok(out) => Ok((out, RunTimes { setup, total })),
+            Ok(out) => Ok((
+                out,
+                RunTimes {
+                    setup,
+                    total,
+                    steal,
+                },
+            )),
             Err(Error::NoStatus {
                 env,
                 mut detail,

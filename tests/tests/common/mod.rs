@@ -16,10 +16,11 @@ pub fn run_ok(env: &VcanEnv, cmd: &Cmd, what: &str) -> String {
         .run_timed(cmd)
         .unwrap_or_else(|e| panic!("{what}: harness error: {e}"));
     eprintln!(
-        "{what}: backend={} setup={:?} total={:.2?}",
+        "{what}: backend={} setup={:?} total={:.2?} host steal={:.2?}",
         env.backend_name(),
         times.setup,
-        times.total
+        times.total,
+        times.steal
     );
     assert_success(&out, what);
     out.stdout_str()
