@@ -81,6 +81,9 @@ pub mod channels {
     pub const HIL_TARGET_TRUTH: &str = "HIL_TARGET_TRUTH";
     /// `hil::OperatorCommand`: arm, disarm, quick stop, fault reset.
     pub const HIL_OPERATOR: &str = "HIL_OPERATOR";
+    /// `hil::DriveInject`, test tools -> virtual drives: a fault to inject. Not in [`ALL`]:
+    /// test tooling, not part of a run that the bench records and reports.
+    pub const HIL_DRIVE_INJECT: &str = "HIL_DRIVE_INJECT";
 
     /// Every channel with the LCM type it carries (for tools and tests).
     pub const ALL: &[(&str, &str)] = &[

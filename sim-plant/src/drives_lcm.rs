@@ -8,23 +8,18 @@
 //! subscribing instance receives every message on the group (a receive thread and a notify
 //! pipe, about 5 syscalls per message), while a publish-only instance costs one `sendto`.
 //!
-//! [`InjectListener`]: fault injection over LCM. Operator messages (`hil::operator_command`)
-//! on [`INJECT_CHANNEL`] carry an `--inject` spec in `source` (command 0, no operator code).
-//! The listener needs its own subscribing handle; the binary opens it on a separate URL so that
+//! [`InjectListener`]: fault injection over LCM, `hil::drive_inject` messages on
+//! `HIL_DRIVE_INJECT`. The listener needs its own subscribing handle; the binary opens it on a separate URL so that
 //! its receive thread sees only injection traffic, not the 1 kHz status and command streams.
 
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use lcm::Lcm;
 use lcmtypes::channels;
-use lcmtypes::hil::{CameraMeasurement as CameraMsg, OperatorCommand, TargetTruth};
+use lcmtypes::hil::{CameraMeasurement as CameraMsg, DriveInject, TargetTruth};
 use sim_plant::edge;
 use sim_plant::sim::Simulation;
 
-/// Channel of the fault-injection messages (not one of `lcmtypes::channels`: only the virtual
-/// drives and test tools use it).
-pub const INJECT_CHANNEL: &str = "HIL_DRIVE_INJECT";
-
-/// Injection specs waiting for the loop; more are dropped (and counted).
+/// Injections waiting for the loop; more are dropped (and counted).
 const INJECT_QUEUE: usize = 64;
 
 /// Reused messages for the camera and the truth; publishing allocates nothing once the
@@ -70,29 +65,31 @@ impl CellPublisher {
     }
 }
 
-/// Receives injection specs from [`INJECT_CHANNEL`] on its own handle.
+/// Receives injections from `HIL_DRIVE_INJECT` on its own handle.
 pub struct InjectListener {
     lcm: Lcm,
-    rx: Receiver<String>,
+    rx: Receiver<DriveInject>,
     dropped: Receiver<()>,
 }
 
 impl InjectListener {
-    /// Opens `url` and subscribes to [`INJECT_CHANNEL`].
+    /// Opens `url` and subscribes to `HIL_DRIVE_INJECT`.
     pub fn open(url: &str) -> lcm::Result<Self> {
         Self::with(Lcm::open(url)?)
     }
 
     /// Subscribes on an open handle (tests use `memq://`).
     pub fn with(mut lcm: Lcm) -> lcm::Result<Self> {
-        let (tx, rx) = crossbeam_channel::bounded::<String>(INJECT_QUEUE);
+        let (tx, rx) = crossbeam_channel::bounded::<DriveInject>(INJECT_QUEUE);
         let (dtx, dropped) = crossbeam_channel::bounded::<()>(INJECT_QUEUE);
-        let push = move |tx: &Sender<String>, m: OperatorCommand| {
-            if let Err(TrySendError::Full(_)) = tx.try_send(m.source) {
+        let push = move |tx: &Sender<DriveInject>, m: DriveInject| {
+            if let Err(TrySendError::Full(_)) = tx.try_send(m) {
                 let _ = dtx.try_send(());
             }
         };
-        lcm.subscribe(INJECT_CHANNEL, move |_, m: OperatorCommand| push(&tx, m))?;
+        lcm.subscribe(channels::HIL_DRIVE_INJECT, move |_, m: DriveInject| {
+            push(&tx, m)
+        })?;
         Ok(InjectListener { lcm, rx, dropped })
     }
 
@@ -101,13 +98,13 @@ impl InjectListener {
         self.lcm.fileno()
     }
 
-    /// Dispatches what liblcm has queued (no waiting) and returns the next spec, if any.
-    pub fn poll(&mut self) -> lcm::Result<Option<String>> {
+    /// Dispatches what liblcm has queued (no waiting) and returns the next injection, if any.
+    pub fn poll(&mut self) -> lcm::Result<Option<DriveInject>> {
         while self.lcm.handle_timeout(std::time::Duration::ZERO)? {}
         Ok(self.rx.try_recv().ok())
     }
 
-    /// Specs lost because the loop did not keep up.
+    /// Injections lost because the loop did not keep up.
     pub fn dropped(&self) -> usize {
         self.dropped.len()
     }
@@ -192,22 +189,47 @@ mod tests {
     }
 
     #[test]
-    fn injection_specs_arrive_over_lcm() {
+    fn injections_arrive_over_lcm_in_order() {
         let mut l = InjectListener::with(Lcm::memq().unwrap()).unwrap();
         assert_eq!(l.poll().unwrap(), None);
-        for spec in ["ms:0:2:silent", "sync:300:1:fault=0x2310"] {
-            let m = OperatorCommand {
-                source: spec.into(),
+        let sent = [
+            DriveInject {
+                seq: 1,
+                when: DriveInject::AT_MS,
+                node: 2,
+                action: DriveInject::SILENT,
                 ..Default::default()
-            };
-            l.lcm_mut().publish(INJECT_CHANNEL, &m).unwrap();
+            },
+            DriveInject {
+                seq: 2,
+                when: DriveInject::AT_SYNC,
+                at: 300,
+                node: 1,
+                action: DriveInject::FAULT,
+                param: 0x2310,
+                ..Default::default()
+            },
+        ];
+        for m in &sent {
+            l.lcm_mut().publish(channels::HIL_DRIVE_INJECT, m).unwrap();
         }
-        assert_eq!(l.poll().unwrap().as_deref(), Some("ms:0:2:silent"));
-        assert_eq!(
-            l.poll().unwrap().as_deref(),
-            Some("sync:300:1:fault=0x2310")
-        );
+        assert_eq!(l.poll().unwrap().as_ref(), Some(&sent[0]));
+        assert_eq!(l.poll().unwrap().as_ref(), Some(&sent[1]));
         assert_eq!(l.poll().unwrap(), None);
         assert_eq!(l.dropped(), 0);
+    }
+
+    #[test]
+    fn a_full_queue_counts_what_it_drops() {
+        let mut l = InjectListener::with(Lcm::memq().unwrap()).unwrap();
+        let m = DriveInject::default();
+        for _ in 0..INJECT_QUEUE + 3 {
+            l.lcm_mut().publish(channels::HIL_DRIVE_INJECT, &m).unwrap();
+        }
+        let mut got = 0;
+        while l.poll().unwrap().is_some() {
+            got += 1;
+        }
+        assert_eq!((got, l.dropped()), (INJECT_QUEUE, 3));
     }
 }

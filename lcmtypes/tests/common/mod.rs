@@ -21,6 +21,7 @@ macro_rules! for_all_types {
             "hil"
         );
         $m!(lcmtypes::hil::ControllerStatus, "controller_status", "hil");
+        $m!(lcmtypes::hil::DriveInject, "drive_inject", "hil");
         $m!(lcmtypes::hil::DriveStatus, "drive_status", "hil");
         $m!(lcmtypes::hil::JointCommand, "joint_command", "hil");
         $m!(lcmtypes::hil::JointStatus, "joint_status", "hil");

@@ -21,8 +21,9 @@
 //! `drop-rx=<frames>`, `delay-tx=<us>` (0 ends it), `silent`, `talk`, `fault=<code>`,
 //! `corrupt=<frames>` (bits flipped), `truncate=<frames>` (last byte dropped).
 //!
-//! The same specs arrive over LCM with `--inject-lcm-url URL`: a `hil.operator_command` on
-//! `HIL_DRIVE_INJECT` whose `source` is the spec (`ms:0:<node>:<action>` acts at once). That
+//! The same injections arrive over LCM with `--inject-lcm-url URL`: a `hil.drive_inject` on
+//! `HIL_DRIVE_INJECT` (the spec's fields typed: `when`, `at`, `node`, `action`, `param`;
+//! `AT_MS` with `at` 0 acts at once). A spec and a message are checked by the same code. That
 //! handle subscribes, so it belongs on a URL of its own.
 //!
 //! LCM out (`--lcm`, on by default; `--lcm false` for CAN only): after each physics step the
@@ -53,6 +54,7 @@ use sim_plant::sim::Simulation;
 #[path = "../drives_lcm.rs"]
 mod drives_lcm;
 use drives_lcm::{CellPublisher, InjectListener};
+use lcmtypes::hil::DriveInject;
 
 #[derive(Parser, Debug)]
 #[command(about = "CiA 402 virtual servo drives on SocketCAN, driven by the sim-plant physics")]
@@ -96,8 +98,8 @@ struct Args {
     /// sim topology). Each message costs every subscribing LCM process about 5 syscalls.
     #[arg(long, default_value_t = 1)]
     truth_every: u32,
-    /// Take fault injections (`--inject` specs in the `source` of a hil.operator_command on
-    /// HIL_DRIVE_INJECT) from this LCM URL. Off by default; use a URL of its own (another
+    /// Take fault injections (hil.drive_inject messages on HIL_DRIVE_INJECT) from this LCM
+    /// URL. Off by default; use a URL of its own (another
     /// port), since a subscribing handle receives every message sent to its group.
     #[arg(long)]
     inject_lcm_url: Option<String>,
@@ -135,46 +137,96 @@ fn parse_int(s: &str, what: &str, spec: &str) -> anyhow::Result<u64> {
     r.with_context(|| format!("--inject {spec:?}: {what} {s:?} is not a number"))
 }
 
-fn parse_injection(spec: &str) -> anyhow::Result<Injection> {
+/// `--inject` action names, the `hil.drive_inject` action each stands for, and whether it
+/// takes `=<n>` (the message's `param`).
+const ACTIONS: [(&str, i8, bool); 8] = [
+    ("drop-tx", DriveInject::DROP_TX, true),
+    ("drop-rx", DriveInject::DROP_RX, true),
+    ("delay-tx", DriveInject::DELAY_TX, true),
+    ("silent", DriveInject::SILENT, false),
+    ("talk", DriveInject::TALK, false),
+    ("fault", DriveInject::FAULT, true),
+    ("corrupt", DriveInject::CORRUPT, true),
+    ("truncate", DriveInject::TRUNCATE, true),
+];
+
+/// An `--inject` spec as the `hil.drive_inject` it stands for (the one checked form of both).
+fn parse_spec(spec: &str) -> anyhow::Result<DriveInject> {
     let parts: Vec<&str> = spec.split(':').collect();
     let [kind, at, node, action] = parts[..] else {
         bail!("--inject {spec:?}: want sync:<n>:<node>:<action> or ms:<t>:<node>:<action>");
     };
-    let at = parse_int(at, "time", spec)?;
     let when = match kind {
-        "sync" => When::Sync(at),
-        "ms" => When::Ms(at),
+        "sync" => DriveInject::AT_SYNC,
+        "ms" => DriveInject::AT_MS,
         k => bail!("--inject {spec:?}: {k:?} is neither `sync` nor `ms`"),
     };
+    let at = parse_int(at, "time", spec)?;
     let node = parse_int(node, "node", spec)?;
-    if !(1..=127).contains(&node) {
+    let Ok(node) = i8::try_from(node) else {
         bail!("--inject {spec:?}: node {node} not in 1..=127");
-    }
-    let (name, arg) = action.split_once('=').unwrap_or((action, ""));
-    let n = || -> anyhow::Result<u64> { parse_int(arg, name, spec) };
-    let small = |v: u64| -> anyhow::Result<u32> {
-        u32::try_from(v).with_context(|| format!("--inject {spec:?}: {v} too large"))
     };
-    let action = match name {
-        "drop-tx" => Action::DropTx(small(n()?)?),
-        "drop-rx" => Action::DropRx(small(n()?)?),
-        "delay-tx" => Action::DelayTx(n()?),
-        "silent" => Action::Silent(true),
-        "talk" => Action::Silent(false),
-        "fault" => Action::Fault(
-            u16::try_from(n()?)
-                .with_context(|| format!("--inject {spec:?}: code exceeds 16 bits"))?,
+    let (name, arg) = action.split_once('=').unwrap_or((action, ""));
+    let Some(&(_, action, with_param)) = ACTIONS.iter().find(|a| a.0 == name) else {
+        let names: Vec<&str> = ACTIONS.iter().map(|a| a.0).collect();
+        bail!(
+            "--inject {spec:?}: unknown action {name:?} ({})",
+            names.join(", ")
+        );
+    };
+    let param = if with_param {
+        parse_int(arg, name, spec)?
+    } else {
+        0
+    };
+    let big = |v: u64| i64::try_from(v).unwrap_or(i64::MAX);
+    Ok(DriveInject {
+        when,
+        at: big(at),
+        node,
+        action,
+        param: big(param),
+        ..Default::default()
+    })
+}
+
+fn parse_injection(spec: &str) -> anyhow::Result<Injection> {
+    injection(&parse_spec(spec)?).map_err(|e| anyhow::anyhow!("--inject {spec:?}: {e}"))
+}
+
+/// Checks a `hil.drive_inject` (from LCM or from a spec) and turns it into an injection; the
+/// error names the field.
+fn injection(m: &DriveInject) -> Result<Injection, String> {
+    let at = u64::try_from(m.at).map_err(|_| format!("at {} is negative", m.at))?;
+    let when = match m.when {
+        DriveInject::AT_SYNC => When::Sync(at),
+        DriveInject::AT_MS => When::Ms(at),
+        w => return Err(format!("when {w} is neither AT_SYNC nor AT_MS")),
+    };
+    if !(1..=127).contains(&m.node) {
+        return Err(format!("node {} not in 1..=127", m.node));
+    }
+    let frames =
+        || u32::try_from(m.param).map_err(|_| format!("param {} is not a frame count", m.param));
+    let action = match m.action {
+        DriveInject::DROP_TX => Action::DropTx(frames()?),
+        DriveInject::DROP_RX => Action::DropRx(frames()?),
+        DriveInject::DELAY_TX => Action::DelayTx(
+            u64::try_from(m.param).map_err(|_| format!("param {} us is negative", m.param))?,
         ),
-        "corrupt" => Action::Corrupt(small(n()?)?, Corruption::FlipBits),
-        "truncate" => Action::Corrupt(small(n()?)?, Corruption::Truncate),
-        a => bail!(
-            "--inject {spec:?}: unknown action {a:?} (drop-tx, drop-rx, delay-tx, silent, talk, \
-             fault, corrupt, truncate)"
+        DriveInject::SILENT => Action::Silent(true),
+        DriveInject::TALK => Action::Silent(false),
+        DriveInject::FAULT => Action::Fault(
+            u16::try_from(m.param)
+                .map_err(|_| format!("param (fault code) {:#x} exceeds 16 bits", m.param))?,
         ),
+        DriveInject::CORRUPT => Action::Corrupt(frames()?, Corruption::FlipBits),
+        DriveInject::TRUNCATE => Action::Corrupt(frames()?, Corruption::Truncate),
+        a => return Err(format!("action {a} is not one of DROP_TX..TRUNCATE")),
     };
     Ok(Injection {
         when,
-        node: node as u8,
+        node: m.node as u8,
         action,
         done: false,
     })
@@ -556,28 +608,31 @@ fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
     }
 }
 
-/// Takes the injection specs LCM delivered; a bad one is reported and skipped, never fatal.
+/// Takes the injections LCM delivered; a bad one is reported and skipped, never fatal.
 fn take_lcm_injections(
     l: &mut InjectListener,
     injections: &mut Vec<Injection>,
     n: usize,
     stats: &mut LoopStats,
 ) -> anyhow::Result<()> {
-    while let Some(spec) = l.poll().context("LCM injection listener")? {
-        let refused = match parse_injection(&spec) {
+    while let Some(m) = l.poll().context("LCM injection listener")? {
+        let refused = match injection(&m) {
             Ok(i) if i.node as usize > n => Some(format!("node {} does not exist", i.node)),
             Ok(_) if injections.len() == injections.capacity() => Some("list full".into()),
             Ok(i) => {
                 injections.push(i);
                 None
             }
-            Err(e) => Some(e.to_string()),
+            Err(e) => Some(e),
         };
         match refused {
             None => stats.lcm_injections += 1,
             Some(why) => {
                 stats.lcm_injections_refused += 1;
-                eprintln!("virtual-drives: LCM injection {spec:?} refused: {why}");
+                eprintln!(
+                    "virtual-drives: LCM injection seq {} {m:?} refused: {why}",
+                    m.seq
+                );
             }
         }
     }
@@ -656,6 +711,70 @@ mod tests {
         ] {
             let e = parse_injection(bad).unwrap_err().to_string();
             assert!(e.contains(bad), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_spec_is_the_message_with_the_same_fields() {
+        let m = parse_spec("sync:300:2:fault=0x2310").unwrap();
+        assert_eq!(
+            (m.when, m.at, m.node, m.action, m.param),
+            (DriveInject::AT_SYNC, 300, 2, DriveInject::FAULT, 0x2310)
+        );
+        let m = parse_spec("ms:0:1:talk").unwrap();
+        assert_eq!(
+            (m.when, m.at, m.node, m.action, m.param),
+            (DriveInject::AT_MS, 0, 1, DriveInject::TALK, 0)
+        );
+        // Every action name maps to its own code, and back to the same injection.
+        for (name, code, with_param) in ACTIONS {
+            let spec = format!("ms:5:3:{name}{}", if with_param { "=7" } else { "" });
+            let m = parse_spec(&spec).unwrap();
+            assert_eq!(m.action, code, "{spec}");
+            assert_eq!(injection(&m).unwrap(), parse_injection(&spec).unwrap());
+        }
+    }
+
+    #[test]
+    fn a_bad_message_is_refused_naming_the_field() {
+        let ok = DriveInject {
+            when: DriveInject::AT_SYNC,
+            at: 10,
+            node: 1,
+            action: DriveInject::DROP_TX,
+            param: 3,
+            ..Default::default()
+        };
+        assert_eq!(
+            injection(&ok).unwrap(),
+            Injection {
+                when: When::Sync(10),
+                node: 1,
+                action: Action::DropTx(3),
+                done: false
+            }
+        );
+        type Edit = fn(&mut DriveInject);
+        let cases: [(Edit, &str); 7] = [
+            (|m| m.when = 0, "when 0"),
+            (|m| m.at = -1, "at -1"),
+            (|m| m.node = 0, "node 0"),
+            (|m| m.node = -5, "node -5"),
+            (|m| m.action = 9, "action 9"),
+            (|m| m.param = -1, "param -1"),
+            (
+                |m| {
+                    m.action = DriveInject::FAULT;
+                    m.param = 0x1_0000
+                },
+                "0x10000 exceeds 16 bits",
+            ),
+        ];
+        for (edit, want) in cases {
+            let mut m = ok.clone();
+            edit(&mut m);
+            let e = injection(&m).unwrap_err();
+            assert!(e.contains(want), "{m:?}: {e}");
         }
     }
 }

@@ -23,6 +23,8 @@ use canopen::master::{DriveMaster, DriveSetup, MasterConfig, MasterEvent};
 use canopen::sdo::{SdoClient, SdoOutcome};
 use canopen::{Frame, Instant};
 use clap::{Parser, ValueEnum};
+use lcmtypes::channels;
+use lcmtypes::hil::DriveInject;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum Program {
@@ -810,23 +812,33 @@ fn reset_faults(rig: &mut Rig, timeout_ms: u64) -> Res<u64> {
 /// Where the faults program sends its injections: a port of its own, so that the drives'
 /// subscribing handle sees nothing else.
 const INJECT_URL: &str = "udpm://239.255.76.67:7669?ttl=0";
-/// virtual-drives' injection channel (`sim-plant/src/drives_lcm.rs`).
-const INJECT_CHANNEL: &str = "HIL_DRIVE_INJECT";
-
-/// Sends `--inject` specs to the drives over LCM.
-struct Injector(lcm::Lcm);
+/// Sends `hil.drive_inject` messages to the drives over LCM.
+struct Injector {
+    lcm: lcm::Lcm,
+    seq: i64,
+}
 
 impl Injector {
-    fn send(&mut self, spec: &str) -> Res<()> {
-        let m = lcmtypes::hil::OperatorCommand {
+    /// Injects `action` (with `param`, see `drive_inject.lcm`) into `node` at `at`, counted in
+    /// `when` (`DriveInject::AT_SYNC` or `AT_MS`).
+    fn send(&mut self, when: i8, at: u64, node: u8, action: i8, param: i64) -> Res<()> {
+        self.seq += 1;
+        let m = DriveInject {
             utime: clock::now().as_micros() as i64,
-            source: spec.to_string(),
-            ..Default::default()
+            seq: self.seq,
+            when,
+            at: at as i64,
+            node: node as i8,
+            action,
+            param,
         };
-        println!("inject spec={spec}");
-        self.0
-            .publish(INJECT_CHANNEL, &m)
-            .map_err(|e| format!("publishing injection {spec:?}: {e}"))
+        println!(
+            "inject seq={} when={when} at={at} node={node} action={action} param={param}",
+            self.seq
+        );
+        self.lcm
+            .publish(channels::HIL_DRIVE_INJECT, &m)
+            .map_err(|e| format!("publishing injection {m:?}: {e}"))
     }
 }
 
@@ -859,7 +871,10 @@ fn ensure_enabled(rig: &mut Rig, what: &str) -> Res<()> {
 /// not detected at all ends the program; the host test then fails on the missing line.
 fn faults(args: &Args) -> Res<()> {
     let trace = args.work_dir.join("faults.trace");
-    let mut inj = Injector(lcm::Lcm::open(INJECT_URL).map_err(|e| format!("{INJECT_URL}: {e}"))?);
+    let mut inj = Injector {
+        lcm: lcm::Lcm::open(INJECT_URL).map_err(|e| format!("{INJECT_URL}: {e}"))?,
+        seq: 0,
+    };
     // SYNC loss after 20 cycles without SYNC (the bench's setting): a stall of a few ms is not
     // a SYNC loss; the SYNC-loss step below pauses 100 ms.
     let extra: Vec<String> = ["--inject-lcm-url", INJECT_URL, "--sync-loss-cycles", "20"]
@@ -884,7 +899,7 @@ fn faults(args: &Args) -> Res<()> {
     // node 2 to leave Operation Enabled.
     ensure_enabled(&mut rig, "fault")?;
     let e0 = rig.events.len();
-    inj.send("ms:0:1:fault=0x2310")?;
+    inj.send(DriveInject::AT_MS, 0, 1, DriveInject::FAULT, 0x2310)?;
     let r = rig.run_until(
         "node 1 in Fault with EMCY 0x2310 and node 2 stopped",
         5000,
@@ -936,13 +951,13 @@ fn faults(args: &Args) -> Res<()> {
     ensure_enabled(&mut rig, "frame errors")?;
     let s0 = syncs(&rig);
     let before = [rig.buses[0].master.errors(0), rig.buses[0].master.errors(1)];
-    for (at, spec) in [
-        (50, "2:truncate=1"),
-        (150, "1:drop-tx=3"),
-        (250, "2:delay-tx=1500"),
-        (300, "2:delay-tx=0"),
+    for (at, node, action, param) in [
+        (50, 2, DriveInject::TRUNCATE, 1),
+        (150, 1, DriveInject::DROP_TX, 3),
+        (250, 2, DriveInject::DELAY_TX, 1500),
+        (300, 2, DriveInject::DELAY_TX, 0),
     ] {
-        inj.send(&format!("sync:{}:{spec}", s0 + at))?;
+        inj.send(DriveInject::AT_SYNC, s0 + at, node, action, param)?;
     }
     run_to_sync(&mut rig, s0 + 400)?;
     for (i, b) in before.iter().enumerate() {
@@ -982,7 +997,7 @@ fn faults(args: &Args) -> Res<()> {
     // 5. Node 2 goes silent: heartbeat loss.
     ensure_enabled(&mut rig, "heartbeat loss")?;
     let e3 = rig.events.len();
-    inj.send("ms:0:2:silent")?;
+    inj.send(DriveInject::AT_MS, 0, 2, DriveInject::SILENT, 0)?;
     let t_silent = clock::now();
     let r = rig.run_until("heartbeat loss", 3000, |r| {
         has_event(r, e3, |e| matches!(e, MasterEvent::HeartbeatLost { .. }))
