@@ -172,6 +172,63 @@ fn lockstep_constrained_optimal_converges() {
 /// Messages collected by an LCM handler.
 type Shared<T> = Arc<Mutex<Vec<T>>>;
 
+/// Subscribes `channel` and collects every message, with a queue deep enough that a test that
+/// blocks on the controller process (for its exit) loses none.
+fn collect<M: lcmtypes::Message + Send + 'static>(lcm: &mut Lcm, channel: &str) -> Shared<M> {
+    let got: Shared<M> = Arc::default();
+    let g = got.clone();
+    let id = lcm
+        .subscribe(channel, move |_, m: M| g.lock().unwrap().push(m))
+        .unwrap();
+    lcm.set_queue_capacity(id, 100_000).unwrap();
+    got
+}
+
+/// Dispatches every message that reached `lcm` before this call: publishes a marker and
+/// handles traffic until it comes back (udpm hands a handle its own publishes, in order with
+/// the others), within 10 s.
+fn drain(lcm: &mut Lcm) {
+    const MARK: &str = "BIN_CONTROLLER_TEST_DRAIN";
+    let back = collect::<JointStatus>(lcm, MARK);
+    lcm.publish(MARK, &JointStatus::default()).unwrap();
+    let give_up = Instant::now() + Duration::from_secs(10);
+    while back.lock().unwrap().is_empty() {
+        assert!(Instant::now() < give_up, "own drain marker never came back");
+        lcm.handle_timeout(Duration::from_millis(100)).unwrap();
+    }
+}
+
+/// Starts the controller on `cfg` in lockstep for `steps` plant steps and steps `node` on each
+/// of its commands, re-announcing the plant state after 100 ms without traffic (a controller
+/// that started after the first status), as `sim-plant --mode lockstep` does; `on_step` sees
+/// the plant after each step. Returns the steps taken (within 120 s), the controller's exit
+/// status and its stderr, after every message it sent has been handled.
+fn run_lockstep(
+    lcm: &mut Lcm,
+    node: &mut PlantNode,
+    cfg: &Path,
+    steps: usize,
+    mut on_step: impl FnMut(&mut PlantNode),
+) -> (usize, std::process::ExitStatus, String) {
+    let mut child = spawn_controller(cfg, "lockstep", steps as f64 * 1e-3);
+    node.publish(lcm).unwrap();
+    let give_up = Instant::now() + Duration::from_secs(120);
+    let mut k = 0;
+    while k < steps && Instant::now() < give_up {
+        if node.lockstep_poll(lcm).unwrap() {
+            k += 1;
+            on_step(node);
+            continue;
+        }
+        if !lcm.handle_timeout(Duration::from_millis(100)).unwrap() {
+            node.publish_status(lcm).unwrap();
+        }
+    }
+    let status = child.wait().unwrap();
+    drain(lcm);
+    (k, status, stderr_of(&mut child))
+}
+
 /// Tracking after convergence of one lockstep run [m].
 #[derive(Debug, Clone, Copy)]
 struct Tracking {
@@ -184,7 +241,7 @@ struct Tracking {
 /// Runs `name` for `seconds` in lockstep against the swinging plant and asserts it converges
 /// within the torque limits.
 fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
-    let steps = (seconds * 1e3) as u64;
+    let steps = (seconds * 1e3) as usize;
     let dir = tempfile::tempdir().unwrap();
     let cfg = config_from(dir.path(), name, |t| {
         let t = t.replace(
@@ -205,66 +262,33 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
     let mut sim = Simulation::from_scenario(&swinging_scenario()).unwrap();
     sim.operator(Operator::Arm);
     let mut node = PlantNode::new(&mut lcm, sim).unwrap();
-    // Commands as the plant saw them: (mode, max |tau| / limit, all finite).
-    let seen: Arc<Mutex<Vec<(i8, f64, bool)>>> = Arc::default();
-    let s2 = seen.clone();
-    let lim2 = limits.clone();
-    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
-        let ratio = m
-            .tau_motor
-            .iter()
-            .zip(&lim2)
-            .map(|(t, l)| t.abs() / l)
-            .fold(0.0, f64::max);
-        let finite = m.tau_motor.iter().all(|t| t.is_finite());
-        s2.lock().unwrap().push((m.mode, ratio, finite));
-    })
-    .unwrap();
-    // Clamped commands and unclamped demands by controller seq, to check one against the other.
-    let cmds: Shared<(i64, Vec<f64>)> = Arc::default();
-    let demands: Shared<(i64, Vec<f64>)> = Arc::default();
-    let (c2, d2) = (cmds.clone(), demands.clone());
-    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
-        if m.mode == JointCommand::TORQUE {
-            c2.lock().unwrap().push((m.seq, m.tau_motor));
-        }
-    })
-    .unwrap();
-    lcm.subscribe(channels::HIL_KVS_REFERENCE, move |_, m: KvsReference| {
-        d2.lock().unwrap().push((m.seq, m.tau_demand));
-    })
-    .unwrap();
-    let statuses: Shared<ControllerStatus> = Arc::default();
-    let st2 = statuses.clone();
-    lcm.subscribe(
-        channels::HIL_CONTROLLER_STATUS,
-        move |_, m: ControllerStatus| st2.lock().unwrap().push(m),
-    )
-    .unwrap();
-    let mut child = spawn_controller(&cfg, "lockstep", seconds);
-    node.publish(&mut lcm).unwrap();
-    let mut dist = Vec::with_capacity(steps as usize);
-    let give_up = Instant::now() + Duration::from_secs(120);
-    let mut k = 0;
-    while k < steps && Instant::now() < give_up {
-        if node.lockstep_poll(&mut lcm).unwrap() {
-            k += 1;
-            let truth = node.sim().truth().pose.translation.vector;
-            let w = arm
-                .wrist_point(node.sim().plant().link_q(), Coordinates::Link)
-                .unwrap();
-            dist.push((w - truth).norm());
-            continue;
-        }
-        if !lcm.handle_timeout(Duration::from_millis(100)).unwrap() {
-            node.publish_status(&mut lcm).unwrap();
-        }
-    }
-    let status = child.wait().unwrap();
-    let err = stderr_of(&mut child);
+    let commands = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
+    let references = collect::<KvsReference>(&mut lcm, channels::HIL_KVS_REFERENCE);
+    let statuses = collect::<ControllerStatus>(&mut lcm, channels::HIL_CONTROLLER_STATUS);
+    let mut dist = Vec::with_capacity(steps);
+    let (k, status, err) = run_lockstep(&mut lcm, &mut node, &cfg, steps, |node| {
+        let truth = node.sim().truth().pose.translation.vector;
+        let w = arm
+            .wrist_point(node.sim().plant().link_q(), Coordinates::Link)
+            .unwrap();
+        dist.push((w - truth).norm());
+    });
     assert_eq!(k, steps, "plant stepped {k} of {steps}; controller: {err}");
     assert!(status.success(), "controller: {err}");
-    let seen = seen.lock().unwrap();
+    let commands = commands.lock().unwrap();
+    // Commands as the plant saw them: (mode, max |tau| / limit, all finite).
+    let seen: Vec<(i8, f64, bool)> = commands
+        .iter()
+        .map(|m| {
+            let ratio = m
+                .tau_motor
+                .iter()
+                .zip(&limits)
+                .map(|(t, l)| t.abs() / l)
+                .fold(0.0, f64::max);
+            (m.mode, ratio, m.tau_motor.iter().all(|t| t.is_finite()))
+        })
+        .collect();
     let torque = seen.iter().filter(|c| c.0 == JointCommand::TORQUE).count();
     let worst = seen.iter().map(|c| c.1).fold(0.0, f64::max);
     let tail = &dist[dist.len() - 500..];
@@ -283,14 +307,21 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
     );
     assert!(seen.iter().all(|c| c.2), "non-finite torque");
     // kvs_reference.tau_demand is the RDC torque before the clamp: the command is its clamp.
-    let (cmds, demands) = (cmds.lock().unwrap(), demands.lock().unwrap());
-    let by_seq: std::collections::HashMap<i64, &Vec<f64>> =
-        cmds.iter().map(|(s, t)| (*s, t)).collect();
+    let by_seq: std::collections::HashMap<i64, &Vec<f64>> = commands
+        .iter()
+        .filter(|c| c.mode == JointCommand::TORQUE)
+        .map(|c| (c.seq, &c.tau_motor))
+        .collect();
     let mut matched = 0;
     let mut demand_worst = 0.0f64;
-    for (seq, d) in demands.iter() {
+    for (seq, d) in references
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|r| (r.seq, &r.tau_demand))
+    {
         assert_eq!(d.len(), limits.len(), "tau_demand length");
-        let Some(c) = by_seq.get(seq) else { continue };
+        let Some(c) = by_seq.get(&seq) else { continue };
         matched += 1;
         for ((d, c), l) in d.iter().zip(c.iter()).zip(&limits) {
             assert!(
@@ -377,48 +408,21 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
     sim.operator(Operator::Arm);
     let mut lcm = Lcm::open(URL).unwrap();
     let mut node = PlantNode::new(&mut lcm, sim).unwrap();
-    let cmds: Shared<JointCommand> = Arc::default();
-    let refs: Shared<KvsReference> = Arc::default();
-    let (c2, r2) = (cmds.clone(), refs.clone());
-    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
-        c2.lock().unwrap().push(m)
-    })
-    .unwrap();
-    lcm.subscribe(channels::HIL_KVS_REFERENCE, move |_, m: KvsReference| {
-        r2.lock().unwrap().push(m)
-    })
-    .unwrap();
-    let statuses: Shared<ControllerStatus> = Arc::default();
-    let s2 = statuses.clone();
-    lcm.subscribe(
-        channels::HIL_CONTROLLER_STATUS,
-        move |_, m: ControllerStatus| s2.lock().unwrap().push(m),
-    )
-    .unwrap();
-    let mut child = spawn_controller(&cfg, "lockstep", SECONDS);
-    node.publish(&mut lcm).unwrap();
+    let cmds = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
+    let refs = collect::<KvsReference>(&mut lcm, channels::HIL_KVS_REFERENCE);
+    let statuses = collect::<ControllerStatus>(&mut lcm, channels::HIL_CONTROLLER_STATUS);
     // Tip-to-beacon distance in the arm's plane after each plant step [m].
     let mut dist = Vec::with_capacity(steps);
-    let give_up = Instant::now() + Duration::from_secs(120);
-    while dist.len() < steps && Instant::now() < give_up {
-        if node.lockstep_poll(&mut lcm).unwrap() {
-            let b = node.sim().truth().pose.translation.vector;
-            let t = node
-                .sim_mut()
-                .plant_mut()
-                .frame_pose(tip)
-                .translation
-                .vector;
-            dist.push((t.xy() - b.xy()).norm());
-            continue;
-        }
-        if !lcm.handle_timeout(Duration::from_millis(100)).unwrap() {
-            node.publish_status(&mut lcm).unwrap();
-        }
-    }
-    let status = child.wait().unwrap();
-    while lcm.handle_timeout(Duration::from_millis(50)).unwrap() {}
-    let err = stderr_of(&mut child);
+    let (_, status, err) = run_lockstep(&mut lcm, &mut node, &cfg, steps, |node| {
+        let b = node.sim().truth().pose.translation.vector;
+        let t = node
+            .sim_mut()
+            .plant_mut()
+            .frame_pose(tip)
+            .translation
+            .vector;
+        dist.push((t.xy() - b.xy()).norm());
+    });
     assert_eq!(
         dist.len(),
         steps,
@@ -554,40 +558,25 @@ fn stale_status_gives_zero_torque() {
     netns_reexec::reexec!("stale_status_gives_zero_torque");
     let cfg = root().join("controller/configs/m16ib_jacobian.toml");
     let mut lcm = Lcm::open(URL).unwrap();
-    let seen: Arc<Mutex<Vec<JointCommand>>> = Arc::default();
-    let s2 = seen.clone();
-    lcm.subscribe(channels::HIL_JOINT_COMMAND, move |_, m: JointCommand| {
-        s2.lock().unwrap().push(m)
-    })
-    .unwrap();
+    let seen = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
     let mut child = spawn_controller(&cfg, "realtime", 2.0);
-    // Feed statuses at ~1 kHz until the controller has commanded torque for 200 cycles (or 20 s
-    // pass: a bound for a stuck run, not a timing assertion), then go silent.
+    // One status per command the controller sends (it commands every 1 ms, so statuses flow
+    // at 1 kHz; one every 100 ms while it starts), until it has commanded torque for 200
+    // cycles (or 20 s pass: a bound for a stuck run, not a timing assertion); then silence.
     let give_up = Instant::now() + Duration::from_secs(20);
     let mut seq = 1;
-    let torque_count = |s: &Arc<Mutex<Vec<JointCommand>>>| {
-        s.lock()
-            .unwrap()
-            .iter()
-            .filter(|c| c.mode == JointCommand::TORQUE)
-            .count()
-    };
-    while torque_count(&seen) < 200 && Instant::now() < give_up {
+    while torque_count_of(&seen.lock().unwrap()) < 200 && Instant::now() < give_up {
         lcm.publish(channels::HIL_JOINT_STATUS, &status(seq, 7))
             .unwrap();
         seq += 1;
-        let until = Instant::now() + Duration::from_millis(1);
-        while Instant::now() < until {
-            lcm.handle_timeout(Duration::from_micros(200)).unwrap();
-        }
+        lcm.handle_timeout(Duration::from_millis(100)).unwrap();
     }
     let silent_from = seen.lock().unwrap().len();
-    // Collect until the controller exits.
-    while child.try_wait().unwrap().is_none() {
-        lcm.handle_timeout(Duration::from_millis(10)).unwrap();
-    }
-    while lcm.handle_timeout(Duration::from_millis(50)).unwrap() {}
+    // Collect until the controller exits (its --duration-s), then what is still on the way.
+    let exit = child.wait().unwrap();
+    drain(&mut lcm);
     let err = stderr_of(&mut child);
+    assert!(exit.success(), "controller: {err}");
     let seen = seen.lock().unwrap();
     assert!(torque_count_of(&seen) >= 200, "controller never ran: {err}");
     let torque: Vec<_> = seen
@@ -629,23 +618,41 @@ fn torque_count_of(s: &[JointCommand]) -> usize {
     s.iter().filter(|c| c.mode == JointCommand::TORQUE).count()
 }
 
+/// SIGINT ends the real-time loop at the next cycle with the summary. Sent once the loop runs
+/// (its first command is out), so the summary counts cycles.
 #[test]
 fn sigint_stops_cleanly_with_a_summary() {
+    netns_reexec::reexec!("sigint_stops_cleanly_with_a_summary");
     let cfg = root().join("controller/configs/m16ib_constrained.toml");
+    let mut lcm = Lcm::open(URL).unwrap();
+    let commands = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
     let mut child = Command::new(env!("CARGO_BIN_EXE_controller"))
         .arg(&cfg)
-        .args(["--lcm-url", "memq://", "--rt-priority", "10"])
+        .args(["--lcm-url", URL, "--rt-priority", "10"])
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // Let it get into its loop (the summary would report 0 cycles otherwise; either passes).
-    std::thread::sleep(Duration::from_millis(300));
+    let give_up = Instant::now() + Duration::from_secs(20);
+    while commands.lock().unwrap().is_empty() {
+        if Instant::now() >= give_up {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("no command within 20 s: {}", stderr_of(&mut child));
+        }
+        lcm.handle_timeout(Duration::from_millis(100)).unwrap();
+    }
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGINT) }, 0);
     let status = child.wait().unwrap();
     let err = stderr_of(&mut child);
     assert!(status.success(), "{status}: {err}");
-    assert!(err.contains("controller: done;"), "{err}");
+    let cycles: u64 = err
+        .split("compute time over ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no summary in: {err}"));
+    assert!(cycles >= 1, "{err}");
     // SCHED_FIFO / mlockall either worked or were reported as refused.
     assert!(
         err.contains("SCHED_FIFO") && (err.contains("memory locked") || err.contains("mlockall")),
