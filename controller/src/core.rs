@@ -4,8 +4,10 @@
 //! [`Controller::new`]: forward kinematics of the measured joints gives the camera pose for
 //! VSDC; the tailored Jacobian KVS always produces the J4-J6 reference (wrist IK) and, with
 //! `kvs_law = "jacobian"`, J1-J3 too; with `kvs_law = "optimal"` J1-J3 come from the eq 10-13 QP,
-//! fed at each fused measurement with the VSDC prediction over the next vision period converted
-//! to joint space by the arm IK, and M, C, G from the simplified J1-J3 model.
+//! fed at each fused measurement with the VSDC prediction over the next vision period. The
+//! conversion of that prediction to joint space (arm IK per point) and M, C, G of the simplified
+//! J1-J3 model run with the QP ([`ArmHorizon`], on the worker thread in real time), not in the
+//! 1 kHz step.
 
 use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use robot_model::{
@@ -16,8 +18,8 @@ use serde::{Deserialize, Serialize};
 use crate::ConfigError;
 use crate::kvs::jacobian::{JacobianKvs, JacobianKvsConfig, KvsHold, KvsReference};
 use crate::kvs::optimal::{
-    HorizonInput, KvsReference3, MAX_HORIZON, OptimalKvs, OptimalKvsConfig, OptimalKvsCounters,
-    OptimalKvsInputs, ReferenceSource,
+    FrozenModel, HorizonMap, KvsReference3, MAX_HORIZON, OptimalKvs, OptimalKvsConfig,
+    OptimalKvsCounters, ReferenceSource,
 };
 use crate::rdc::{Rdc, RdcConfig, RdcInputs, RdcOutputs};
 use crate::vsdc::{
@@ -138,13 +140,51 @@ pub struct Controller {
     camera: FrameId,
     vsdc: Vsdc,
     jac: JacobianKvs,
-    optimal: Option<(OptimalKvs, SimplifiedArm, AnthropomorphicArm)>,
+    optimal: Option<OptimalKvs>,
     rdc: Rdc,
     step_index: i64,
     horizon: [PredictedPoint; MAX_HORIZON],
-    q_tgt: [Vector3<f64>; MAX_HORIZON],
-    qd_tgt: [Vector3<f64>; MAX_HORIZON],
     ref3: KvsReference3,
+}
+
+/// The 6-DOF [`HorizonMap`]: the wrist-point target of each predicted point to J1-J3 by the arm
+/// IK, its velocity through the wrist-point Jacobian, and M, C, G of the simplified J1-J3 model
+/// (J4-J6 frozen) at the measured state.
+pub struct ArmHorizon {
+    arm: AnthropomorphicArm,
+    simp: SimplifiedArm,
+}
+
+impl HorizonMap for ArmHorizon {
+    fn map(
+        &mut self,
+        points: &[PredictedPoint],
+        q: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        q_tgt: &mut [Vector3<f64>],
+        qd_tgt: &mut [Vector3<f64>],
+    ) -> Option<FrozenModel> {
+        for ((p, qt), qdt) in points.iter().zip(q_tgt.iter_mut()).zip(qd_tgt.iter_mut()) {
+            let a = self.arm.arm_ik(&p.position, Coordinates::Motor).ok()?;
+            let q6 = [a[0], a[1], a[2], 0.0, 0.0, 0.0];
+            *qt = Vector3::new(a[0], a[1], a[2]);
+            let j = self.arm.wrist_jacobian(&q6, Coordinates::Motor).ok()?;
+            *qdt = j.lu().solve(&p.velocity)?;
+        }
+        let d = self
+            .simp
+            .compute(
+                &[q[0], q[1], q[2]],
+                &[qd[0], qd[1], qd[2]],
+                Coordinates::Motor,
+            )
+            .ok()?;
+        Some(FrozenModel {
+            m: d.m,
+            c: d.c,
+            g: d.g,
+        })
+    }
 }
 
 impl Controller {
@@ -168,11 +208,17 @@ impl Controller {
         let optimal = match cfg.kvs_law {
             KvsLaw::Jacobian => None,
             KvsLaw::Optimal => {
-                let kvs = OptimalKvs::new(cfg.optimal.clone(), cfg.threaded_qp)?;
                 let simp = SimplifiedArm::new(&model, &cfg.frozen_wrist, Coordinates::Motor)
                     .map_err(|e| ConfigError::new("frozen_wrist", e.to_string()))?;
-                let arm = jac.arm().clone();
-                Some((kvs, simp, arm))
+                let map = ArmHorizon {
+                    arm: jac.arm().clone(),
+                    simp,
+                };
+                Some(OptimalKvs::with_map(
+                    cfg.optimal.clone(),
+                    cfg.threaded_qp,
+                    Box::new(map),
+                )?)
             }
         };
         Ok(Self {
@@ -185,8 +231,6 @@ impl Controller {
             rdc,
             step_index: 0,
             horizon: [PredictedPoint::default(); MAX_HORIZON],
-            q_tgt: [Vector3::zeros(); MAX_HORIZON],
-            qd_tgt: [Vector3::zeros(); MAX_HORIZON],
             ref3: KvsReference3::default(),
             cfg,
         })
@@ -205,7 +249,7 @@ impl Controller {
     }
 
     pub fn optimal_counters(&self) -> Option<OptimalKvsCounters> {
-        self.optimal.as_ref().map(|o| o.0.counters())
+        self.optimal.as_ref().map(|o| o.counters())
     }
 
     /// Solve time of the newest QP plan the optimal law received [s]; `None` for the Jacobian
@@ -217,7 +261,7 @@ impl Controller {
     /// Interior-point iterations of the newest QP plan the optimal law received (0 before the
     /// first); `None` for the Jacobian law. For the binary's controller status.
     pub fn optimal_last_iterations(&self) -> Option<u32> {
-        self.optimal.as_ref().map(|o| o.0.last_iterations())
+        self.optimal.as_ref().map(|o| o.last_iterations())
     }
 
     /// Pose of the camera in the world for motor angles `q`.
@@ -253,47 +297,21 @@ impl Controller {
         self.jac
             .step(dt, &inp.q, &inp.qd, &out.estimate, &mut out.reference);
         out.optimal_source = None;
-        if let Some((kvs, simp, arm)) = &mut self.optimal {
-            let n = kvs.config().horizon;
-            let mut horizon = None;
-            if out.estimate.outcome == MeasurementOutcome::Fused && !out.estimate.stop_approaching {
+        if let Some(kvs) = &mut self.optimal {
+            let c = kvs.config();
+            let n = c.horizon + c.plan_lead_steps;
+            let fused =
+                out.estimate.outcome == MeasurementOutcome::Fused && !out.estimate.stop_approaching;
+            if fused {
                 self.vsdc.predict_horizon(&mut self.horizon[..n]);
-                let mut ok = true;
-                for i in 0..n {
-                    let p = &self.horizon[i];
-                    match arm.arm_ik(&p.position, Coordinates::Motor) {
-                        Ok(a) => {
-                            let q6 = [a[0], a[1], a[2], 0.0, 0.0, 0.0];
-                            self.q_tgt[i] = Vector3::new(a[0], a[1], a[2]);
-                            match arm.wrist_jacobian(&q6, Coordinates::Motor) {
-                                Ok(j) => match j.lu().solve(&p.velocity) {
-                                    Some(v) => self.qd_tgt[i] = v,
-                                    None => ok = false,
-                                },
-                                Err(_) => ok = false,
-                            }
-                        }
-                        Err(_) => ok = false,
-                    }
-                }
-                let q3 = [inp.q[0], inp.q[1], inp.q[2]];
-                let qd3 = [inp.qd[0], inp.qd[1], inp.qd[2]];
-                if ok && let Ok(d) = simp.compute(&q3, &qd3, Coordinates::Motor) {
-                    horizon = Some(HorizonInput {
-                        q_tgt: &self.q_tgt[..n],
-                        qd_tgt: &self.qd_tgt[..n],
-                        m: d.m,
-                        c: d.c,
-                        g: d.g,
-                    });
-                }
             }
-            let oi = OptimalKvsInputs {
-                q: Vector3::new(inp.q[0], inp.q[1], inp.q[2]),
-                qd: Vector3::new(inp.qd[0], inp.qd[1], inp.qd[2]),
-                horizon,
-            };
-            kvs.step(self.step_index, &oi, &mut self.ref3);
+            kvs.step_points(
+                self.step_index,
+                Vector3::new(inp.q[0], inp.q[1], inp.q[2]),
+                Vector3::new(inp.qd[0], inp.qd[1], inp.qd[2]),
+                fused.then_some(&self.horizon[..n]),
+                &mut self.ref3,
+            );
             if out.reference.hold == KvsHold::None || out.reference.hold == KvsHold::Singular {
                 for j in 0..3 {
                     out.reference.q_d[j] = self.ref3.q_d[j];

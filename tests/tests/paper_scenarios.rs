@@ -113,12 +113,23 @@ struct Figures {
 
 /// Runs `cfg` on `scenario` for `seconds` of simulated time, lockstep.
 fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
+    run_armed_at(scenario, cfg, seconds, 0)
+}
+
+/// Same, with the plant running `arm_ms` before it is armed and the controller starts (the
+/// target swings from plant time 0, brakes hold the arm): a different phase of the swing at the
+/// start. The real-time bench arms ~0.3 s after the plant starts.
+fn run_armed_at(scenario: &Scenario, cfg: ControllerConfig, seconds: f64, arm_ms: i64) -> Figures {
     let model = nominal_model();
     let arm = AnthropomorphicArm::new(&model, "tool0").expect("wrist arm");
     let tool = model.frame_id("tool0").expect("tool0");
     let mut ctl = Controller::new(model.clone(), cfg).unwrap_or_else(|e| panic!("{e}"));
     let limits: Vec<f64> = ctl.rdc().torque_limits().to_vec();
     let mut sim = Simulation::from_scenario(scenario).unwrap_or_else(|e| panic!("{e}"));
+    for _ in 0..arm_ms {
+        let _ = sim.poll_camera();
+        sim.step();
+    }
     sim.operator(Operator::Arm);
     // Grasp orientation: the tool's rotation in the target frame at the start. The controller's
     // wrist IK puts tool0 at the rotation it is given, while the camera reports the target
@@ -404,91 +415,105 @@ fn fig8_aggressive_jacobian_saturates() {
     );
 }
 
-/// Fig 12: the Fig 8 gain with the constrained optimal KVS for J1-J3.
+/// Fig 12: the Fig 8 gain with the constrained optimal KVS for J1-J3, as shipped in
+/// `controller/configs/m16ib_constrained.toml` (the bench's default scenario), its QP solved
+/// inline with the same 4-step plan lead the worker gets in real time.
 ///
 /// What kept the command over the limits before (measured here, 39 % of steps, worst 260 %,
 /// J4 680 %): (1) the J4-J6 reference stepped at every fused frame (fixed in the wrist
 /// feedforward; the wrist reference acceleration is also bounded to 60 % of each wrist motor's
-/// torque over its inertia, since J4-J6 are not in the QP); (2) the QP plans right up to tau_max, and with no effort term in eq 10 it
-/// does so whenever there is any error, so everything eq 12 does not see lands on top of a
-/// command already at the limit: the RDC robust term (M K_rdc = 1.6-2.1 Nm at K_rdc = 2000,
-/// 40-70 % of the J1-J3 limits), the eq 13 feedback, the plant's friction, and the flexible
-/// joints' response to the plan's torque steps (a rigid plant without noise gives 9 % worst).
-/// The method's answer, used here: the QP's torque rows keep `tau_reserve` = 25 % of each
-/// limit back, and the feedback terms are sized to fit in it: K_rdc = 300 on J1-J3
-/// (M K_rdc = 0.21-0.31 Nm, 6-10 %), eq 13 kp = 50 /s^2, kd = 10 /s, friction ~4 %, leaving
-/// ~10 % for the simplified, frozen M, C, G. mu = 0.003 s^2 weighs the velocity error a little
-/// more so a new frame's correction is spread over the period instead of one torque step.
+/// torque over its inertia, since J4-J6 are not in the QP); (2) the QP plans right up to
+/// tau_max, and with no effort term in eq 10 it does so whenever there is any error, so
+/// everything eq 12 does not see lands on top of a command already at the limit: the RDC robust
+/// term (M K_rdc = 1.6-2.1 Nm at K_rdc = 2000, 40-70 % of the J1-J3 limits), the eq 13
+/// feedback, the plant's friction, and the flexible joints' response to the plan's torque steps.
+/// The answer: the QP's torque rows keep `tau_reserve` of each limit back and the feedback
+/// terms are sized to fit in it (K_rdc = 150 on J1-J3, eq 13 kp = 50 /s^2, kd = 10 /s). A 25 %
+/// reserve (the session-2 setting) passed at arming phase 0 only: at 150, 300, 450, 600 and
+/// 1300 ms the slower arm lost the target from the camera's view and never converged, so the
+/// test now runs every phase below; 15 % converges at all of them.
 fn fig12_optimal() -> ControllerConfig {
-    let mut c = aggressive();
-    c.kvs_law = KvsLaw::Optimal;
-    // The default 30 motor rad/s (0.1-0.15 rad/s at the 1:200-320 gears) cannot follow a
-    // 0.8 m/s swing; the drives' 418.9 rad/s (4000 rpm) is the real limit.
-    c.optimal.v_max = [418.9; 3];
-    c.optimal.tau_reserve = 0.25;
-    c.optimal.mu = 0.003;
-    c.optimal.feedback_kp = [50.0; 3];
-    c.optimal.feedback_kd = [10.0; 3];
-    if let controller::rdc::RdcLaw::Robust { k_rdc, .. } = &mut c.rdc.law {
-        k_rdc[..3].fill(300.0);
-    }
+    let p = root().join("controller/configs/m16ib_constrained.toml");
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let mut table: toml::Table = text
+        .parse()
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    // `[runtime]` is the binary's; the harness does its camera re-expression itself.
+    table.remove("runtime");
+    let mut c = ControllerConfig::from_toml(&table.to_string(), &p.display().to_string())
+        .unwrap_or_else(|e| panic!("{e}"));
+    c.validate()
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    assert_eq!(c.kvs_law, KvsLaw::Optimal, "{}", p.display());
+    c.threaded_qp = false;
     c
 }
+
+/// Arming phases of the Fig 12 test [ms after the plant starts].
+const FIG12_ARM_MS: [i64; 8] = [0, 150, 300, 450, 600, 800, 1000, 1300];
 
 #[test]
 fn fig12_constrained_optimal_keeps_torque_in_limits() {
     let a = run(&swinging_scenario(), aggressive(), RUN_S);
-    let f = run(&swinging_scenario(), fig12_optimal(), RUN_S);
     report("fig12 jacobian", &a);
-    report("fig12 optimal", &f);
-    let (applied, failed, fallback_steps) = f.qp.expect("optimal law counters");
-    // One plan per 30 Hz frame: 8 s gives 240 frames, less the first before the target is seen.
-    assert!(applied >= 200, "plans applied {applied}");
-    assert_eq!((failed, fallback_steps), (0, 0), "QP failures / fallback");
-    // Tracking converges: measured 1.72 s and 12.9 mm RMS (the Jacobian law: 0.9 s, 9.3 mm).
-    let t = f
-        .convergence_s
-        .expect("W never stayed within 50 mm of the target");
-    assert!(t < 3.0, "convergence {t} s");
-    assert!(f.rms_pos_m < 0.025, "RMS position {} m", f.rms_pos_m);
-    // Torque: measured over the limit on 4.2 % of steps, worst 29 % (J3; J4-J6, which the QP
-    // does not plan, stay within 23 % through the wrist acceleration bound), and once tracking
-    // (after 2 s) 3.6 % of steps, worst 16 %. The Jacobian law at the same gain: 12 % of
-    // steps, worst 834 %. Bounds with some room for the other laws' changes: 7 % / 45 %
-    // overall, 6 % / 30 % once tracking.
-    assert!(
-        f.sat_share < 0.07,
-        "over the limit on {} of steps",
-        f.sat_share
-    );
-    assert!(
-        f.worst_excess_pct < 45.0,
-        "worst excess {} %",
-        f.worst_excess_pct
-    );
-    assert!(
-        f.late_share < 0.06,
-        "tracking: over on {} of steps",
-        f.late_share
-    );
-    assert!(
-        f.late_worst < 30.0,
-        "tracking: worst excess {} %",
-        f.late_worst
-    );
-    assert!(
-        f.worst_excess_pct < 0.1 * a.worst_excess_pct,
-        "{} vs {}",
-        f.worst_excess_pct,
-        a.worst_excess_pct
-    );
-    // And the arm can follow its reference: at most 14.8 mrad behind q_d (Jacobian: 100).
-    assert!(
-        f.ref_err_max < 0.3 * a.ref_err_max,
-        "|q_d - q| {} vs {} rad",
-        f.ref_err_max,
-        a.ref_err_max
-    );
+    for arm_ms in FIG12_ARM_MS {
+        let f = run_armed_at(&swinging_scenario(), fig12_optimal(), RUN_S, arm_ms);
+        report(&format!("fig12 optimal, armed at {arm_ms} ms"), &f);
+        let (applied, failed, fallback_steps) = f.qp.expect("optimal law counters");
+        // One plan per 30 Hz frame: 8 s gives 240 frames, less the first before the target
+        // is seen and any the camera lost.
+        assert!(applied >= 200, "{arm_ms} ms: plans applied {applied}");
+        assert_eq!(failed, 0, "{arm_ms} ms: QP failures");
+        // Measured 0-64 steps: two frames with the target out of view during the approach.
+        assert!(
+            fallback_steps < 150,
+            "{arm_ms} ms: fallback {fallback_steps}"
+        );
+        // Tracking converges: measured 1.42-1.69 s, 12-18 mm RMS (the Jacobian law at phase 0:
+        // 0.9 s, 9.3 mm).
+        let t = f
+            .convergence_s
+            .unwrap_or_else(|| panic!("{arm_ms} ms: never within 50 mm of the target"));
+        assert!(t < 3.0, "{arm_ms} ms: convergence {t} s");
+        assert!(f.rms_pos_m < 0.025, "{arm_ms} ms: RMS {} m", f.rms_pos_m);
+        // Torque: measured over the limit on 8.0-9.4 % of steps, worst 37-48 % (J3), and once
+        // tracking (after 2 s) 7.0-8.4 % of steps, worst 26-43 %: the robust term and the
+        // feedback on top of plans at 85 % of the limit. The Jacobian law at the same gain: 12 %
+        // of steps, worst 834 %.
+        assert!(
+            f.sat_share < 0.12,
+            "{arm_ms} ms: over the limit on {} of steps",
+            f.sat_share
+        );
+        assert!(
+            f.worst_excess_pct < 60.0,
+            "{arm_ms} ms: worst excess {} %",
+            f.worst_excess_pct
+        );
+        assert!(
+            f.late_share < 0.10,
+            "{arm_ms} ms: tracking, over on {} of steps",
+            f.late_share
+        );
+        assert!(
+            f.late_worst < 50.0,
+            "{arm_ms} ms: tracking, worst excess {} %",
+            f.late_worst
+        );
+        assert!(
+            f.worst_excess_pct < 0.1 * a.worst_excess_pct,
+            "{} vs {}",
+            f.worst_excess_pct,
+            a.worst_excess_pct
+        );
+        // And the arm follows its reference (Jacobian law: 100 mrad behind q_d).
+        assert!(
+            f.ref_err_max < 0.5 * a.ref_err_max,
+            "{arm_ms} ms: |q_d - q| {} vs {} rad",
+            f.ref_err_max,
+            a.ref_err_max
+        );
+    }
 }
 
 /// Fig 7. The scenario starts W 0.53 m short of the grasp point almost purely along x
@@ -558,6 +583,17 @@ fn lockstep_runs_are_bit_for_bit_repeatable() {
     );
     assert!(a.qp_iterations.iter().all(|&i| i > 0));
     // Everything but the solve wall times, which are the machine's, not the run's.
+    a.qp_times.clear();
+    b.qp_times.clear();
+    assert_eq!(a, b);
+    // And with the shipped Fig 12 setting, whose plans are held for their 4-step lead.
+    let mut a = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300);
+    let mut b = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300);
+    assert!(
+        a.qp.is_some_and(|(applied, _, _)| applied > 50),
+        "{:?}",
+        a.qp
+    );
     a.qp_times.clear();
     b.qp_times.clear();
     assert_eq!(a, b);

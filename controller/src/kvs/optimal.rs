@@ -39,6 +39,7 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::ConfigError;
+use crate::vsdc::PredictedPoint;
 
 /// Largest horizon the fixed-size request/plan buffers hold (N = 33 at 1 kHz / 30 Hz).
 pub const MAX_HORIZON: usize = 64;
@@ -67,7 +68,14 @@ pub struct OptimalKvsConfig {
     /// Eq 13 state feedback: qdd_d += kp (q_db - q) + kd (qd_db - qd) [1/s^2, 1/s].
     pub feedback_kp: [f64; 3],
     pub feedback_kd: [f64; 3],
-    /// A plan that arrives more than this many steps after its request is late and discarded.
+    /// d: a plan requested at step k starts at step k + d, from the reference state the current
+    /// plan reaches there, with the targets of steps k + d + 1 ..= k + d + N. In real time the
+    /// worker's answer takes 1-4 ms; with d = 0 the steps before it arrives ran without the
+    /// new plan's acceleration, a velocity deficit the weak eq 13 feedback never made up (the
+    /// arm fell ~17 motor rad behind q_d on J2 in the Fig 12 bench). Inline solves hold the plan
+    /// until k + d too, so lockstep runs see the real-time timing.
+    pub plan_lead_steps: usize,
+    /// A plan that arrives more than this many steps after its start is late and discarded.
     pub max_plan_delay_steps: usize,
     /// Past the end of a plan, the plan is extended at constant velocity for this many steps
     /// before falling back to the joint-space servo.
@@ -94,6 +102,7 @@ impl Default for OptimalKvsConfig {
             tau_reserve: 0.0,
             feedback_kp: [400.0; 3],
             feedback_kd: [40.0; 3],
+            plan_lead_steps: 0,
             max_plan_delay_steps: 10,
             max_plan_extension_steps: 33,
             fallback_gain: [2.0; 3],
@@ -131,6 +140,15 @@ impl OptimalKvsConfig {
             return Err(ConfigError::new(
                 "kvs.optimal.horizon",
                 format!("must be in 2..={MAX_HORIZON}, got {}", self.horizon),
+            ));
+        }
+        if self.horizon + self.plan_lead_steps > MAX_HORIZON {
+            return Err(ConfigError::new(
+                "kvs.optimal.plan_lead_steps",
+                format!(
+                    "horizon + plan_lead_steps must be <= {MAX_HORIZON}, got {} + {}",
+                    self.horizon, self.plan_lead_steps
+                ),
             ));
         }
         pos("kvs.optimal.dt", self.dt)?;
@@ -183,6 +201,14 @@ pub struct QpProblem {
     pub m: Matrix3<f64>,
     pub c: Matrix3<f64>,
     pub g: Vector3<f64>,
+    /// Step at which x_0 = (q0, qd0) applies (echoed in the plan).
+    pub start: i64,
+    /// The targets and M, C, G are still to be made from `points` by the [`HorizonMap`]
+    /// (where the QP is solved, off the 1 kHz thread), at the measured `q_meas`, `qd_meas`.
+    pub mapped: bool,
+    pub points: [PredictedPoint; MAX_HORIZON],
+    pub q_meas: Vector3<f64>,
+    pub qd_meas: Vector3<f64>,
 }
 
 impl Default for QpProblem {
@@ -197,8 +223,37 @@ impl Default for QpProblem {
             m: Matrix3::identity(),
             c: Matrix3::zeros(),
             g: Vector3::zeros(),
+            start: 0,
+            mapped: false,
+            points: [PredictedPoint::default(); MAX_HORIZON],
+            q_meas: Vector3::zeros(),
+            qd_meas: Vector3::zeros(),
         }
     }
+}
+
+/// M, C, G of the simplified J1-J3 model frozen at the start of a vision period (eq 12).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrozenModel {
+    pub m: Matrix3<f64>,
+    pub c: Matrix3<f64>,
+    pub g: Vector3<f64>,
+}
+
+/// Turns the VSDC's Cartesian prediction into the QP's joint-space targets and frozen model.
+/// It runs where the QP runs (the worker thread, or inline in lockstep): N inverse kinematics
+/// and Jacobian solves per vision period were the slowest 3 % of the 1 kHz cycles.
+pub trait HorizonMap: Send {
+    /// `points[i]` is the target at step start + 1 + i; writes q_tgt, qd_tgt for the same steps
+    /// and returns M, C, G at the measured J1-J3 state, or None when a point cannot be mapped.
+    fn map(
+        &mut self,
+        points: &[PredictedPoint],
+        q: &Vector3<f64>,
+        qd: &Vector3<f64>,
+        q_tgt: &mut [Vector3<f64>],
+        qd_tgt: &mut [Vector3<f64>],
+    ) -> Option<FrozenModel>;
 }
 
 /// Outcome of one solve.
@@ -209,6 +264,8 @@ pub enum PlanStatus {
     Infeasible,
     /// Iteration or time limit, numerical trouble, or bad input.
     Failed,
+    /// The Cartesian horizon had a point the arm IK could not map (out of reach, singular).
+    Unmapped,
 }
 
 /// Batch solution: x_i = (q[i-1], qd[i-1]) for i = 1..=n; qdd[j] acts from step j to j + 1.
@@ -226,6 +283,15 @@ pub struct QpPlan {
     pub iterations: u32,
     /// The velocity-limit rows were in the QP (false: provably inactive, dropped).
     pub velocity_rows: bool,
+    /// Step of x_0 and x_0 itself (the reference state the plan starts from).
+    pub start: i64,
+    pub q0: Vector3<f64>,
+    pub qd0: Vector3<f64>,
+    /// The joint targets the plan was made for (steps start + 1 ..= start + n), for the
+    /// fallback servo; false when the horizon could not be mapped to joint space.
+    pub targets_valid: bool,
+    pub q_tgt: [Vector3<f64>; MAX_HORIZON],
+    pub qd_tgt: [Vector3<f64>; MAX_HORIZON],
 }
 
 impl Default for QpPlan {
@@ -240,6 +306,12 @@ impl Default for QpPlan {
             solve_time: 0.0,
             iterations: 0,
             velocity_rows: true,
+            start: 0,
+            q0: Vector3::zeros(),
+            qd0: Vector3::zeros(),
+            targets_valid: false,
+            q_tgt: [Vector3::zeros(); MAX_HORIZON],
+            qd_tgt: [Vector3::zeros(); MAX_HORIZON],
         }
     }
 }
@@ -507,6 +579,48 @@ impl OptimalKvsQp {
         }
     }
 
+    /// What the worker (or the inline backend) does with a request: map the Cartesian horizon
+    /// to joint targets when the request carries one (`pr.mapped`), solve, and echo the start
+    /// state and the targets into the plan.
+    pub fn solve_request(
+        &mut self,
+        pr: &mut QpProblem,
+        map: Option<&mut (dyn HorizonMap + '_)>,
+        out: &mut QpPlan,
+    ) {
+        let n = self.n;
+        out.start = pr.start;
+        out.q0 = pr.q0;
+        out.qd0 = pr.qd0;
+        out.targets_valid = false;
+        if pr.mapped {
+            let frozen = map.and_then(|m| {
+                m.map(
+                    &pr.points[..n],
+                    &pr.q_meas,
+                    &pr.qd_meas,
+                    &mut pr.q_tgt[..n],
+                    &mut pr.qd_tgt[..n],
+                )
+            });
+            let Some(f) = frozen else {
+                out.id = pr.id;
+                out.n = n;
+                out.iterations = 0;
+                out.solve_time = 0.0;
+                out.status = PlanStatus::Unmapped;
+                return;
+            };
+            pr.m = f.m;
+            pr.c = f.c;
+            pr.g = f.g;
+        }
+        out.targets_valid = true;
+        out.q_tgt[..n].copy_from_slice(&pr.q_tgt[..n]);
+        out.qd_tgt[..n].copy_from_slice(&pr.qd_tgt[..n]);
+        self.solve(pr, out);
+    }
+
     /// Update the numeric data and solve; the plan is written into `out`.
     pub fn solve(&mut self, pr: &QpProblem, out: &mut QpPlan) {
         let start = Instant::now();
@@ -608,6 +722,8 @@ pub struct OptimalKvsCounters {
     pub busy: u64,
     /// Control steps spent in the fallback servo.
     pub fallback_steps: u64,
+    /// Requests whose horizon could not be mapped to joint space (no plan, not a QP failure).
+    pub unmapped: u64,
 }
 
 /// Joint-space targets of the next vision period and the frozen model, given at the start of it.
@@ -645,13 +761,28 @@ pub struct KvsReference3 {
 }
 
 enum Backend {
-    Inline(Box<OptimalKvsQp>, Box<QpPlan>),
+    Inline {
+        qp: Box<OptimalKvsQp>,
+        plan: Box<QpPlan>,
+        map: Option<Box<dyn HorizonMap>>,
+    },
     Worker {
         tx: Option<Sender<QpProblem>>,
         rx: Option<Receiver<QpPlan>>,
         handle: Option<JoinHandle<()>>,
     },
 }
+
+/// The horizon a step hands in at the start of a vision period.
+#[derive(Clone, Copy)]
+enum Horizon<'a> {
+    Joint(&'a HorizonInput<'a>),
+    /// Cartesian prediction for steps 1 ..= N + d, mapped by the [`HorizonMap`].
+    Points(&'a [PredictedPoint]),
+}
+
+/// Reference state (q_d, qd_d), feedforward acceleration and its source at one step.
+type PlanPoint = (Vector3<f64>, Vector3<f64>, Vector3<f64>, ReferenceSource);
 
 /// Time constant [s] of the velocity lag in the fallback servo and in hold.
 const FALLBACK_LAG: f64 = 0.02;
@@ -664,8 +795,11 @@ pub struct OptimalKvs {
     plan: Box<QpPlan>,
     /// Step at which the active plan's x_0 applies; None before the first plan.
     plan_start: Option<i64>,
-    /// Step and id of the outstanding request.
-    pending: Option<(i64, u64)>,
+    /// A plan received before its start step (plan_lead_steps > 0), and that step.
+    next: Box<QpPlan>,
+    next_start: Option<i64>,
+    /// Id of the outstanding request.
+    pending: Option<u64>,
     next_id: u64,
     /// Latest targets, for the fallback servo: (start step, q_tgt, qd_tgt, n).
     tgt_start: Option<i64>,
@@ -679,19 +813,39 @@ pub struct OptimalKvs {
 
 impl OptimalKvs {
     /// `threaded` = true solves on a worker thread (real time); false solves inline at the
-    /// request step, which makes lockstep runs repeatable.
+    /// request step, which makes lockstep runs repeatable. Horizons come in joint space
+    /// ([`OptimalKvs::step`]).
     pub fn new(cfg: OptimalKvsConfig, threaded: bool) -> Result<Self, ConfigError> {
+        Self::build(cfg, threaded, None)
+    }
+
+    /// Same, with the map that turns Cartesian horizons ([`OptimalKvs::step_points`]) into joint
+    /// targets on the worker (or inline).
+    pub fn with_map(
+        cfg: OptimalKvsConfig,
+        threaded: bool,
+        map: Box<dyn HorizonMap>,
+    ) -> Result<Self, ConfigError> {
+        Self::build(cfg, threaded, Some(map))
+    }
+
+    fn build(
+        cfg: OptimalKvsConfig,
+        threaded: bool,
+        map: Option<Box<dyn HorizonMap>>,
+    ) -> Result<Self, ConfigError> {
         let qp = OptimalKvsQp::with_time_limit(cfg.clone(), threaded)?;
         let backend = if threaded {
             let (tx, rx_req) = bounded::<QpProblem>(1);
             let (tx_plan, rx) = bounded::<QpPlan>(1);
             let mut qp = qp;
+            let mut map = map;
             let handle = std::thread::Builder::new()
                 .name("kvs-qp".into())
                 .spawn(move || {
                     let mut plan = Box::<QpPlan>::default();
-                    for req in rx_req.iter() {
-                        qp.solve(&req, &mut plan);
+                    for mut req in rx_req.iter() {
+                        qp.solve_request(&mut req, map.as_deref_mut(), &mut plan);
                         if tx_plan.send(*plan).is_err() {
                             break;
                         }
@@ -706,7 +860,11 @@ impl OptimalKvs {
                 handle: Some(handle),
             }
         } else {
-            Backend::Inline(Box::new(qp), Box::default())
+            Backend::Inline {
+                qp: Box::new(qp),
+                plan: Box::default(),
+                map,
+            }
         };
         Ok(Self {
             cfg,
@@ -714,6 +872,8 @@ impl OptimalKvs {
             request: Box::default(),
             plan: Box::default(),
             plan_start: None,
+            next: Box::default(),
+            next_start: None,
             pending: None,
             next_id: 1,
             tgt_start: None,
@@ -745,7 +905,7 @@ impl OptimalKvs {
     pub fn plan_ready(&self) -> bool {
         match &self.backend {
             Backend::Worker { rx, .. } => rx.as_ref().is_some_and(|r| !r.is_empty()),
-            Backend::Inline(..) => false,
+            Backend::Inline { .. } => false,
         }
     }
 
@@ -769,19 +929,27 @@ impl OptimalKvs {
             last_iterations: self.last.last_iterations,
         };
         self.plan_start = None;
+        self.next_start = None;
         self.pending = None;
         self.tgt_start = None;
         self.started = true;
     }
 
     fn accept(&mut self, plan: &QpPlan, now_step: i64) {
-        let Some((req_step, id)) = self.pending else {
-            return;
-        };
-        if plan.id != id {
+        if self.pending != Some(plan.id) {
             return; // stale answer to a superseded request
         }
         self.pending = None;
+        let n = self.cfg.horizon;
+        if plan.targets_valid {
+            self.tgt_q[..n].copy_from_slice(&plan.q_tgt[..n]);
+            self.tgt_qd[..n].copy_from_slice(&plan.qd_tgt[..n]);
+            self.tgt_start = Some(plan.start);
+        }
+        if plan.status == PlanStatus::Unmapped {
+            self.counters.unmapped += 1;
+            return;
+        }
         self.last.last_solve_time = plan.solve_time;
         self.last.last_iterations = plan.iterations;
         match plan.status {
@@ -790,60 +958,113 @@ impl OptimalKvs {
                 self.counters.infeasible += 1;
                 return;
             }
-            PlanStatus::Failed => {
+            PlanStatus::Failed | PlanStatus::Unmapped => {
                 self.counters.failed += 1;
                 return;
             }
         }
         let threaded = matches!(self.backend, Backend::Worker { .. });
-        if now_step - req_step > self.cfg.max_plan_delay_steps as i64
+        if now_step - plan.start > self.cfg.max_plan_delay_steps as i64
             || (threaded && plan.solve_time > self.cfg.solver_time_limit)
         {
             self.counters.late += 1;
             return;
         }
-        *self.plan = *plan;
-        self.plan_start = Some(req_step);
         self.counters.plans_applied += 1;
+        if now_step >= plan.start {
+            *self.plan = *plan;
+            self.plan_start = Some(plan.start);
+        } else {
+            *self.next = *plan;
+            self.next_start = Some(plan.start);
+        }
     }
 
-    /// One control step at step index `now_step` (1 step = `cfg.dt`).
-    pub fn step(&mut self, now_step: i64, inp: &OptimalKvsInputs, out: &mut KvsReference3) {
-        if !self.started {
-            self.reset(inp.q, inp.qd);
+    /// Reference state, feedforward acceleration and source of the active plan at `step`, or
+    /// None when the plan (with its extension) does not cover it.
+    fn plan_state(&self, step: i64) -> Option<PlanPoint> {
+        let start = self.plan_start?;
+        let n = self.cfg.horizon as i64;
+        let i = step - start;
+        if (0..n).contains(&i) {
+            let iu = i as usize;
+            let (q, qd) = if iu == 0 {
+                (self.plan.q0, self.plan.qd0)
+            } else {
+                (self.plan.q[iu - 1], self.plan.qd[iu - 1])
+            };
+            Some((q, qd, self.plan.qdd[iu], ReferenceSource::Plan))
+        } else if i >= n && i - n <= self.cfg.max_plan_extension_steps as i64 {
+            // x_N is plan.q[N - 1]; beyond it, constant terminal velocity.
+            let last = self.cfg.horizon - 1;
+            let extra = (i - n) as f64 * self.cfg.dt;
+            Some((
+                self.plan.q[last] + self.plan.qd[last] * extra,
+                self.plan.qd[last],
+                Vector3::zeros(),
+                ReferenceSource::PlanExtended,
+            ))
+        } else {
+            None
         }
-        // 1. Collect a finished plan, never waiting.
+    }
+
+    /// One control step at step index `now_step` (1 step = `cfg.dt`); `inp.horizon` holds the
+    /// joint targets of steps now + 1 ..= now + N + d.
+    pub fn step(&mut self, now_step: i64, inp: &OptimalKvsInputs, out: &mut KvsReference3) {
+        let h = inp.horizon.as_ref().map(Horizon::Joint);
+        self.step_with(now_step, inp.q, inp.qd, h, out);
+    }
+
+    /// One control step with a Cartesian horizon (`points[i]`: target at step now + 1 + i, at
+    /// least N + d of them), mapped by the [`HorizonMap`] given to [`OptimalKvs::with_map`].
+    pub fn step_points(
+        &mut self,
+        now_step: i64,
+        q: Vector3<f64>,
+        qd: Vector3<f64>,
+        points: Option<&[PredictedPoint]>,
+        out: &mut KvsReference3,
+    ) {
+        self.step_with(now_step, q, qd, points.map(Horizon::Points), out);
+    }
+
+    fn step_with(
+        &mut self,
+        now_step: i64,
+        q: Vector3<f64>,
+        qd: Vector3<f64>,
+        horizon: Option<Horizon>,
+        out: &mut KvsReference3,
+    ) {
+        if !self.started {
+            self.reset(q, qd);
+        }
+        // 1. Collect a finished plan, never waiting; start a held plan whose step has come.
         if let Backend::Worker { rx: Some(rx), .. } = &self.backend
             && let Ok(plan) = rx.try_recv()
         {
             self.accept(&plan, now_step);
         }
+        if self.next_start.is_some_and(|s| s <= now_step) {
+            std::mem::swap(&mut self.plan, &mut self.next);
+            self.plan_start = self.next_start.take();
+        }
         // 2. The reference of this step from the active plan.
         let n = self.cfg.horizon as i64;
-        let mut x_q = self.last.q_d;
-        let mut x_qd = self.last.qd_d;
-        let mut u = Vector3::zeros();
-        let mut source = ReferenceSource::Fallback;
-        if let Some(start) = self.plan_start {
-            let i = now_step - start;
-            if (0..n).contains(&i) {
-                let iu = i as usize;
-                if iu > 0 {
-                    x_q = self.plan.q[iu - 1];
-                    x_qd = self.plan.qd[iu - 1];
-                }
-                u = self.plan.qdd[iu];
-                source = ReferenceSource::Plan;
-            } else if i >= n && i - n <= self.cfg.max_plan_extension_steps as i64 {
-                // x_N is plan.q[N - 1]; beyond it, constant terminal velocity.
-                let last = self.cfg.horizon - 1;
-                let extra = (i - n) as f64 * self.cfg.dt;
-                x_q = self.plan.q[last] + self.plan.qd[last] * extra;
-                x_qd = self.plan.qd[last];
-                source = ReferenceSource::PlanExtended;
-            }
-        }
-        if source == ReferenceSource::Fallback {
+        let (mut x_q, mut x_qd, mut u, mut source) = self.plan_state(now_step).unwrap_or((
+            self.last.q_d,
+            self.last.qd_d,
+            Vector3::zeros(),
+            ReferenceSource::Fallback,
+        ));
+        if source == ReferenceSource::Fallback && self.next_start.is_some() {
+            // A plan waits for its start step: bridge to it at constant velocity, the same
+            // extrapolation its x_0 was predicted with, so it starts without a jump.
+            x_q = self.last.q_d + self.last.qd_d * self.cfg.dt;
+            x_qd = self.last.qd_d;
+            source = ReferenceSource::PlanExtended;
+        } else if source == ReferenceSource::Fallback {
             if let Some(ts) = self.tgt_start {
                 // Joint-space servo on the latest targets (the Jacobian law with J = I, since the
                 // targets are already in joint coordinates), with the safe gain and v_max.
@@ -868,11 +1089,11 @@ impl OptimalKvs {
                 x_q = self.last.q_d + 0.5 * (self.last.qd_d + x_qd) * self.cfg.dt;
             }
         }
-        // 3. A new vision period: request the next plan from this step's reference state. Solved
-        // inline, it starts now, so this step already applies its first acceleration (the old
-        // plan has run out by one step when the frame interval is N + 1 steps).
-        if let Some(h) = inp.horizon {
-            self.request_plan(now_step, &h, x_q, x_qd);
+        // 3. A new vision period: request the plan that starts d steps from now. Solved inline
+        // with d = 0, it starts now, so this step already applies its first acceleration (the
+        // old plan has run out by one step when the frame interval is N + 1 steps).
+        if let Some(h) = horizon {
+            self.request_plan(now_step, h, x_q, x_qd, q, qd);
             if self.plan_start == Some(now_step) {
                 u = self.plan.qdd[0];
                 source = ReferenceSource::Plan;
@@ -885,8 +1106,8 @@ impl OptimalKvs {
             ReferenceSource::Plan | ReferenceSource::PlanExtended
         ) {
             for a in 0..3 {
-                qdd[a] += self.cfg.feedback_kp[a] * (x_q[a] - inp.q[a])
-                    + self.cfg.feedback_kd[a] * (x_qd[a] - inp.qd[a]);
+                qdd[a] += self.cfg.feedback_kp[a] * (x_q[a] - q[a])
+                    + self.cfg.feedback_kd[a] * (x_qd[a] - qd[a]);
             }
         }
         out.q_d = x_q;
@@ -901,40 +1122,63 @@ impl OptimalKvs {
     fn request_plan(
         &mut self,
         now_step: i64,
-        h: &HorizonInput,
-        q0: Vector3<f64>,
-        qd0: Vector3<f64>,
+        h: Horizon,
+        x_q: Vector3<f64>,
+        x_qd: Vector3<f64>,
+        q_meas: Vector3<f64>,
+        qd_meas: Vector3<f64>,
     ) {
         let n = self.cfg.horizon;
-        if h.q_tgt.len() < n || h.qd_tgt.len() < n {
+        let d = self.cfg.plan_lead_steps;
+        let supplied = match h {
+            Horizon::Joint(j) => j.q_tgt.len().min(j.qd_tgt.len()),
+            Horizon::Points(p) => p.len(),
+        };
+        if supplied < n + d {
             self.counters.failed += 1;
             return;
         }
-        self.tgt_q[..n].copy_from_slice(&h.q_tgt[..n]);
-        self.tgt_qd[..n].copy_from_slice(&h.qd_tgt[..n]);
-        self.tgt_start = Some(now_step);
+        // x_0: where the reference will be at the plan's start. The active plan (or its
+        // extension) gives it exactly; otherwise constant velocity from this step's state.
+        let start = now_step + d as i64;
+        let (q0, qd0) = match self.plan_state(start) {
+            Some((pq, pqd, _, _)) if d > 0 => (pq, pqd),
+            _ => (x_q + x_qd * (d as f64 * self.cfg.dt), x_qd),
+        };
         let id = self.next_id;
         self.next_id += 1;
         let r = &mut self.request;
         r.id = id;
         r.n = n;
+        r.start = start;
         r.q0 = q0;
         r.qd0 = qd0;
-        r.q_tgt[..n].copy_from_slice(&h.q_tgt[..n]);
-        r.qd_tgt[..n].copy_from_slice(&h.qd_tgt[..n]);
-        r.m = h.m;
-        r.c = h.c;
-        r.g = h.g;
+        r.q_meas = q_meas;
+        r.qd_meas = qd_meas;
+        match h {
+            Horizon::Joint(j) => {
+                r.mapped = false;
+                r.q_tgt[..n].copy_from_slice(&j.q_tgt[d..d + n]);
+                r.qd_tgt[..n].copy_from_slice(&j.qd_tgt[d..d + n]);
+                r.m = j.m;
+                r.c = j.c;
+                r.g = j.g;
+            }
+            Horizon::Points(p) => {
+                r.mapped = true;
+                r.points[..n].copy_from_slice(&p[d..d + n]);
+            }
+        }
         self.counters.requests += 1;
         match &mut self.backend {
-            Backend::Inline(qp, plan) => {
-                qp.solve(&self.request, plan);
-                self.pending = Some((now_step, id));
+            Backend::Inline { qp, plan, map } => {
+                qp.solve_request(&mut self.request, map.as_deref_mut(), plan);
+                self.pending = Some(id);
                 let p = **plan;
                 self.accept(&p, now_step);
             }
             Backend::Worker { tx: Some(tx), .. } => match tx.try_send(*self.request) {
-                Ok(()) => self.pending = Some((now_step, id)),
+                Ok(()) => self.pending = Some(id),
                 Err(TrySendError::Full(_)) => self.counters.busy += 1,
                 Err(TrySendError::Disconnected(_)) => self.counters.failed += 1,
             },

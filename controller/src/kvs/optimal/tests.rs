@@ -251,7 +251,8 @@ fn impossible_start_velocity_is_reported_infeasible() {
 /// moving at constant velocity; returns the final position error and the KVS.
 fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, OptimalKvs) {
     let cfg = kvs.config().clone();
-    let n = cfg.horizon;
+    let (period, n) = (cfg.horizon, cfg.horizon + cfg.plan_lead_steps);
+    let mut prev: Option<KvsReference3> = None;
     let v_t = Vector3::new(0.5, -0.3, 0.2);
     let q_t0 = Vector3::new(0.8, 0.4, -0.3);
     let target = |k: i64| q_t0 + v_t * (k as f64 * cfg.dt);
@@ -261,7 +262,7 @@ fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, Opti
     let mut tq = vec![Vector3::zeros(); n];
     let mut tqd = vec![Vector3::zeros(); n];
     for k in 0..steps {
-        let new_period = k % n as i64 == 0;
+        let new_period = k % period as i64 == 0;
         if new_period {
             for i in 0..n {
                 tq[i] = target(k + 1 + i as i64);
@@ -282,6 +283,22 @@ fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, Opti
                 .chain(out.qdd_d.iter())
                 .all(|v| v.is_finite())
         );
+        // The reference is one double-integrator trajectory across plans, extensions and the
+        // bridge to a held plan: no jump when a plan takes over (trapezoid update of eq 11).
+        if let Some(p) = prev
+            && out.source != ReferenceSource::Hold
+            && p.source != ReferenceSource::Hold
+        {
+            let step = out.q_d - p.q_d - 0.5 * cfg.dt * (p.qd_d + out.qd_d);
+            // Plans meet eq 11 to the solver tolerance (~2e-9 rad here); a jump from a plan
+            // made for another start state is ~qd d T, 1e-3 rad and more.
+            assert!(
+                step.amax() < 1e-7,
+                "step {k}: jump {step:?} ({:?})",
+                out.source
+            );
+        }
+        prev = Some(out);
         // Ideal RDC: the joint follows the reference exactly.
         q = out.q_d;
         qd = out.qd_d;
@@ -400,4 +417,164 @@ fn dropping_with_an_uncollected_plan_does_not_hang() {
         spins += 1;
     }
     drop(kvs);
+}
+
+#[test]
+fn plan_lead_holds_each_plan_until_its_start_step() {
+    let cfg = OptimalKvsConfig {
+        plan_lead_steps: 4,
+        ..OptimalKvsConfig::default()
+    };
+    let mut kvs = OptimalKvs::new(cfg, false).unwrap();
+    let n = 33 + 4;
+    let tq = vec![Vector3::new(0.1, -0.05, 0.02); n];
+    let tqd = vec![Vector3::zeros(); n];
+    let mut out = KvsReference3::default();
+    let mut sources = Vec::new();
+    for k in 0..6 {
+        let horizon = (k == 0).then(|| HorizonInput {
+            q_tgt: &tq,
+            qd_tgt: &tqd,
+            m: Matrix3::from_diagonal_element(0.01),
+            c: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        });
+        let inp = OptimalKvsInputs {
+            q: out.q_d,
+            qd: out.qd_d,
+            horizon,
+        };
+        kvs.step(k, &inp, &mut out);
+        sources.push(out.source);
+        if k < 4 {
+            // Bridged at constant (zero) velocity: the start state the plan was made from.
+            assert_eq!(out.q_d, Vector3::zeros(), "step {k}");
+        }
+    }
+    // Step 0 holds (no plan yet) and requests; 1-3 bridge to the held plan; it starts at 4.
+    use ReferenceSource::{Hold, Plan, PlanExtended};
+    assert_eq!(
+        sources,
+        [Hold, PlanExtended, PlanExtended, PlanExtended, Plan, Plan]
+    );
+    assert!(out.qdd_d.x > 1.0, "{:?}", out.qdd_d);
+    let c = kvs.counters();
+    assert_eq!((c.requests, c.plans_applied, c.fallback_steps), (1, 1, 0));
+    // Fewer than N + d targets is refused.
+    let short = HorizonInput {
+        q_tgt: &tq[..33],
+        qd_tgt: &tqd[..33],
+        m: Matrix3::from_diagonal_element(0.01),
+        c: Matrix3::zeros(),
+        g: Vector3::zeros(),
+    };
+    let inp = OptimalKvsInputs {
+        q: out.q_d,
+        qd: out.qd_d,
+        horizon: Some(short),
+    };
+    kvs.step(6, &inp, &mut out);
+    assert_eq!(kvs.counters().failed, 1);
+}
+
+#[test]
+fn plan_lead_converges_inline_and_on_the_worker() {
+    let cfg = OptimalKvsConfig {
+        plan_lead_steps: 4,
+        solver_time_limit: 1e3,
+        ..OptimalKvsConfig::default()
+    };
+    for threaded in [false, true] {
+        let kvs = OptimalKvs::new(cfg.clone(), threaded).unwrap();
+        let (err, kvs) = run_kvs(kvs, 2000, true);
+        let c = kvs.counters();
+        assert!(err < 1e-3, "threaded {threaded}: final error {err} rad");
+        assert_eq!(c.plans_applied, c.requests, "{c:?}");
+        assert_eq!(c.fallback_steps, 0, "{c:?}");
+    }
+    let cfg = OptimalKvsConfig {
+        horizon: 60,
+        plan_lead_steps: 5,
+        ..OptimalKvsConfig::default()
+    };
+    let e = cfg.validate().unwrap_err();
+    assert_eq!(e.field, "kvs.optimal.plan_lead_steps");
+}
+
+/// A Cartesian horizon that is already in joint space (q_tgt = position), with a fixed model;
+/// `fail_after` points it refuses to map.
+struct TestMap {
+    fail: bool,
+}
+
+impl HorizonMap for TestMap {
+    fn map(
+        &mut self,
+        points: &[PredictedPoint],
+        _q: &Vector3<f64>,
+        _qd: &Vector3<f64>,
+        q_tgt: &mut [Vector3<f64>],
+        qd_tgt: &mut [Vector3<f64>],
+    ) -> Option<FrozenModel> {
+        if self.fail {
+            return None;
+        }
+        for ((p, q), qd) in points.iter().zip(q_tgt).zip(qd_tgt) {
+            *q = p.position;
+            *qd = p.velocity;
+        }
+        Some(FrozenModel {
+            m: Matrix3::from_diagonal_element(0.01),
+            c: Matrix3::zeros(),
+            g: Vector3::zeros(),
+        })
+    }
+}
+
+#[test]
+fn cartesian_horizons_are_mapped_where_the_qp_runs() {
+    let cfg = OptimalKvsConfig {
+        plan_lead_steps: 2,
+        solver_time_limit: 1e3,
+        ..OptimalKvsConfig::default()
+    };
+    let v_t = Vector3::new(0.5, -0.3, 0.2);
+    let q_t0 = Vector3::new(0.8, 0.4, -0.3);
+    let target = |k: i64| q_t0 + v_t * (k as f64 * 0.001);
+    for (threaded, fail) in [(false, false), (true, false), (false, true), (true, true)] {
+        let mut kvs =
+            OptimalKvs::with_map(cfg.clone(), threaded, Box::new(TestMap { fail })).unwrap();
+        let mut pts = [PredictedPoint::default(); 35];
+        let mut out = KvsReference3::default();
+        for k in 0..1000i64 {
+            let new_period = k % 33 == 0;
+            if new_period {
+                for (i, p) in pts.iter_mut().enumerate() {
+                    p.position = target(k + 1 + i as i64);
+                    p.velocity = v_t;
+                }
+            }
+            kvs.step_points(
+                k,
+                out.q_d,
+                out.qd_d,
+                new_period.then_some(&pts[..]),
+                &mut out,
+            );
+            while threaded && new_period && kvs.plan_pending() && !kvs.plan_ready() {
+                std::thread::sleep(std::time::Duration::from_micros(100));
+            }
+        }
+        let c = kvs.counters();
+        assert_eq!(c.requests, 31, "{c:?}");
+        if fail {
+            // No plan and no targets: counted as unmapped (not a QP failure), the law holds.
+            assert_eq!((c.unmapped, c.failed, c.plans_applied), (31, 0, 0), "{c:?}");
+            assert_eq!(out.source, ReferenceSource::Hold);
+        } else {
+            assert_eq!((c.unmapped, c.plans_applied), (0, 31), "{c:?}");
+            let err = (out.q_d - target(999)).norm();
+            assert!(err < 1e-3, "threaded {threaded}: error {err}");
+        }
+    }
 }
