@@ -120,6 +120,8 @@ struct Rig {
     /// Recorded feedback that carried velocity actual (CAN FD), and how much of it was
     /// non-zero.
     velocity_feedback: (u64, u64),
+    /// Nodes heard on the heartbeat COB (boot-up included), bit `n` for node `n`.
+    heard: u128,
 }
 
 /// An empty Vec whose `cap` elements have been written once, so that pushing in the 1 kHz loop
@@ -197,6 +199,7 @@ impl Rig {
             sync_counter: None,
             fd,
             velocity_feedback: (0, 0),
+            heard: 0,
         })
     }
 
@@ -252,9 +255,15 @@ impl Rig {
         Ok(())
     }
 
-    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until`. One clock read per
-    /// wake-up: under UML every syscall is a ptrace round trip.
+    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until`.
     fn run_until_time(&mut self, until: Instant) -> Res<()> {
+        self.run_until_or(until, |_| false).map(|_| ())
+    }
+
+    /// Runs IO (and the 1 kHz cycle while `cycling`) until `until` or until `done` holds,
+    /// which is checked after each wake-up's frames, timers and sends; returns whether `done`
+    /// ended it. One clock read per wake-up: under UML every syscall is a ptrace round trip.
+    fn run_until_or(&mut self, until: Instant, done: impl Fn(&Rig) -> bool) -> Res<bool> {
         let mut now = clock::now();
         let mut mask = 0u64;
         let mut yielded = false;
@@ -305,8 +314,11 @@ impl Rig {
                 self.drain_events(b, now);
             }
             self.flush()?;
+            if done(self) {
+                return Ok(true);
+            }
             if now >= until {
-                return Ok(());
+                return Ok(false);
             }
             let mut wake = until;
             if self.cycling {
@@ -365,6 +377,9 @@ impl Rig {
     fn on_frame(&mut self, b: usize, now: Instant, f: &Frame) {
         let bus = &mut self.buses[b];
         bus.master.handle_frame(now, f);
+        if let CobKind::Heartbeat(n) = classify(f.id()) {
+            self.heard |= 1 << n;
+        }
         if f.is_data()
             && let CobKind::SdoTx(n) = classify(f.id())
             && let Some(i) = bus.nodes.iter().position(|&x| x == n)
@@ -409,18 +424,17 @@ impl Rig {
         self.run_until_time(clock::now().add_micros(ms * 1000))
     }
 
-    /// Runs until `cond` holds, checking every 1 ms; an error after `timeout_ms`.
+    /// Runs until `cond` holds (checked at every wake-up, no polling interval), returning the
+    /// µs it took; an error after `timeout_ms`.
     fn run_until(&mut self, what: &str, timeout_ms: u64, cond: impl Fn(&Rig) -> bool) -> Res<u64> {
         let t0 = clock::now();
-        let end = t0.add_micros(timeout_ms * 1000);
-        while !cond(self) {
-            let now = clock::now();
-            if now >= end {
-                return Err(format!(
-                    "timed out after {timeout_ms} ms waiting for {what}"
-                ));
-            }
-            self.run_until_time(now.add_micros(1000).min(end))?;
+        if cond(self) {
+            return Ok(0);
+        }
+        if !self.run_until_or(t0.add_micros(timeout_ms * 1000), cond)? {
+            return Err(format!(
+                "timed out after {timeout_ms} ms waiting for {what}"
+            ));
         }
         Ok(clock::now().micros_since(t0))
     }
@@ -526,8 +540,10 @@ fn finish_drives(mut child: Child, trace: &Path) -> Res<Vec<[i64; 8]>> {
 
 /// Waits for the boot-up of every drive (they boot on process start), then reads 0x6076.
 fn boot_and_read_rated(rig: &mut Rig, joints: usize) -> Res<BTreeMap<u8, u32>> {
-    // The drives send boot-up when their process starts; give it time to open its sockets.
-    rig.run_ms(300)?;
+    // The drives send boot-up when their process starts (the rig's sockets are open before
+    // it is spawned, so none is missed).
+    let all = (1..=joints).fold(0u128, |m, n| m | 1 << n);
+    rig.run_until("boot-up of every drive", 5000, |r| r.heard & all == all)?;
     let mut rated = BTreeMap::new();
     for n in 1..=joints as u8 {
         let out = rig.sdo(
@@ -601,8 +617,8 @@ fn functional(args: &Args) -> Res<()> {
     // SYNC loss after 20 cycles, as the bench runs them: this program does not test SYNC loss,
     // and the guest stalls for a few ms at times.
     let loss = ["--sync-loss-cycles".to_string(), "20".to_string()];
-    let child = spawn_drives(args, &loss, &trace)?;
     let mut rig = Rig::new(args)?;
+    let child = spawn_drives(args, &loss, &trace)?;
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
     // Invalid SDOs: unknown object, read-only object, unsupported mode, missing sub-index.
     let a = |index, sub| Address { index, sub };
@@ -881,8 +897,8 @@ fn faults(args: &Args) -> Res<()> {
         .iter()
         .map(|s| s.to_string())
         .collect();
-    let child = spawn_drives(args, &extra, &trace)?;
     let mut rig = Rig::new(args)?;
+    let child = spawn_drives(args, &extra, &trace)?;
     // SYNC with the CiA 301 counter: a steady TPDO delay shows as stale feedback.
     rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
@@ -1044,8 +1060,8 @@ fn percentile(v: &mut [u32], p: f64) -> u32 {
 
 fn timing(args: &Args) -> Res<()> {
     let trace = args.work_dir.join("timing.trace");
-    let child = spawn_drives(args, &[], &trace)?;
     let mut rig = Rig::new(args)?;
+    let child = spawn_drives(args, &[], &trace)?;
     // With the SYNC counter an answer counts only for the SYNC it names, not a later one.
     rig.sync_counter = Some(240);
     let rated = boot_and_read_rated(&mut rig, args.joints)?;
