@@ -11,13 +11,15 @@
 //!   host-side LCM tests.
 //!
 //! Both take a [`Cmd`] (program, arguments, environment, working directory) and give back an
-//! [`Output`]. The probe binaries in `src/bin/` are what the tests run inside.
+//! [`Output`]. The probe binaries in `src/bin/` are what the tests run inside; [`sections`]
+//! splits a guest run's stdout back into the programs it ran.
 
 pub mod bench;
 pub mod netns;
 mod proc;
 pub mod report;
 mod rundir;
+pub mod sections;
 mod shell;
 pub mod vcan;
 

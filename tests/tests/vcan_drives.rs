@@ -25,6 +25,7 @@ use std::time::Duration;
 
 use common::{field, q, vcan};
 use hil_tests::Cmd;
+use hil_tests::sections::Sections;
 use hil_tests::vcan::VcanOptions;
 
 const TEST_MASTER: &str = env!("CARGO_BIN_EXE_test-master");
@@ -32,10 +33,13 @@ const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
 struct Run {
     /// Output of each program, by name, and its exit status.
-    sections: BTreeMap<String, (String, i32)>,
+    sections: Sections,
     candump: String,
     dbc: PathBuf,
     boot: Option<Duration>,
+    /// CPU time the hypervisor stole from the guest's host CPU during the run (see
+    /// `RunTimes::steal`): a 1 kHz loop cannot be on time while its CPU is stolen.
+    steal: Option<Duration>,
     stderr: String,
 }
 
@@ -125,25 +129,13 @@ fn boot_and_run() -> Run {
         .run_timed(&Cmd::shell(&script))
         .unwrap_or_else(|e| panic!("vcan drives run: harness error: {e}"));
     let stdout = out.stdout_str();
-    let mut sections = BTreeMap::new();
-    let mut name = String::new();
-    let mut body = String::new();
-    for line in stdout.lines() {
-        if let Some(n) = line.strip_prefix("== ") {
-            name = n.to_string();
-            body.clear();
-        } else if let Some(s) = line.strip_prefix("status=") {
-            sections.insert(name.clone(), (body.clone(), s.parse().unwrap_or(-1)));
-        } else {
-            body.push_str(line);
-            body.push('\n');
-        }
-    }
+    let sections = Sections::parse(&stdout);
     eprintln!(
-        "vcan drives: backend={} setup={:?} total={:.2?}\n--- stdout\n{stdout}\n--- stderr\n{}",
+        "vcan drives: backend={} setup={:?} total={:.2?} steal={:?}\n--- stdout\n{stdout}\n--- stderr\n{}",
         env.backend_name(),
         times.setup,
         times.total,
+        times.steal,
         out.stderr_str()
     );
     let candump = std::fs::read_to_string(w.join("candump.log")).unwrap_or_default();
@@ -156,6 +148,7 @@ fn boot_and_run() -> Run {
         candump,
         dbc: PathBuf::from(format!("{WORKSPACE}/canopen/dbc/cia402_cst.dbc")),
         boot: times.setup,
+        steal: times.steal,
         stderr: out.stderr_str(),
     }
 }
@@ -163,16 +156,18 @@ fn boot_and_run() -> Run {
 /// The output of program `name`; fails the test unless it ran to its end.
 fn section(name: &str) -> &'static str {
     let r = run();
-    let (body, status) = r
+    let s = r
         .sections
         .get(name)
         .unwrap_or_else(|| panic!("no `{name}` section; stderr:\n{}", r.stderr));
-    assert_eq!(
-        *status, 0,
-        "test-master {name} failed:\n{body}\n{}",
+    assert!(
+        s.succeeded(),
+        "test-master {name} ended with status {:?} (None: never finished):\n{}\n{}",
+        s.status,
+        s.body,
         r.stderr
     );
-    body
+    &s.body
 }
 
 /// Lines starting with `prefix`.
@@ -452,13 +447,16 @@ fn heartbeat_loss_is_detected() {
 fn every_sync_answered_within_the_cycle() {
     let b = section("timing");
     let l = lines(b, "timing")[0];
-    eprintln!("10 s at 1 kHz, 6 drives on 2 buses: {l}");
+    // Stolen over the whole guest run (the 10 s timing program is its last ~12 s).
+    let steal = run().steal;
+    eprintln!("10 s at 1 kHz, 6 drives on 2 buses: {l}; hypervisor steal over the run {steal:?}");
     // The bus's view: a 1 ms slot whose SYNC was never sent (a stalled master) is a miss too,
     // so the fraction is over the slots, not over the SYNCs that went out.
     let on_time = num(l, "on_time_of_slots");
     assert!(
         on_time >= 0.999,
-        "only {:.3} % of the 1 ms slots had every TPDO within the cycle: {l}",
+        "only {:.3} % of the 1 ms slots had every TPDO within the cycle (hypervisor steal over \
+         the run {steal:?}): {l}",
         on_time * 100.0
     );
     assert!(num(l, "tpdo_latency_p50_us") <= num(l, "p99_us"), "{l}");
