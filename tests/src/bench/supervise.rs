@@ -10,10 +10,11 @@
 
 use std::fs::File;
 use std::io::{IsTerminal, Write};
+use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -82,14 +83,33 @@ pub struct Outcome {
 pub const OUTCOME_JSON: &str = "outcome.json";
 
 static STOP: AtomicBool = AtomicBool::new(false);
+/// The self-pipe of the stop signals: the handler writes a byte to `WAKE_WR`, so a `poll(2)`
+/// on `WAKE_RD` wakes at once whichever thread the signal interrupted (liblcm's receive
+/// thread may take it, and then no wait of ours sees EINTR).
+static WAKE_RD: AtomicI32 = AtomicI32::new(-1);
+static WAKE_WR: AtomicI32 = AtomicI32::new(-1);
 
 extern "C" fn on_signal(_: libc::c_int) {
     STOP.store(true, Ordering::SeqCst);
+    let fd = WAKE_WR.load(Ordering::SeqCst);
+    if fd >= 0 {
+        // SAFETY: write(2) is async-signal-safe; a full pipe (EAGAIN) already wakes the poll.
+        unsafe { libc::write(fd, [1u8].as_ptr().cast(), 1) };
+    }
 }
 
-/// Makes SIGINT and SIGTERM set a flag instead of killing the process.
+/// Makes SIGINT and SIGTERM set a flag (and wake [`wait_child_or_stop`] and the supervisor's
+/// waits) instead of killing the process.
 pub fn catch_stop_signals() {
-    // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+    let mut fds = [-1; 2];
+    // SAFETY: pipe2 writes two fds into the array.
+    if WAKE_RD.load(Ordering::SeqCst) < 0
+        && unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_NONBLOCK | libc::O_CLOEXEC) } == 0
+    {
+        WAKE_WR.store(fds[1], Ordering::SeqCst);
+        WAKE_RD.store(fds[0], Ordering::SeqCst);
+    }
+    // SAFETY: the handler stores to an atomic and write(2)s, both async-signal-safe.
     unsafe {
         libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
         libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
@@ -99,6 +119,100 @@ pub fn catch_stop_signals() {
 /// Whether SIGINT or SIGTERM arrived since [`catch_stop_signals`].
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
+}
+
+/// Empties the signal self-pipe (its bytes only wake; the flag is the state).
+fn drain_wake_pipe() {
+    let fd = WAKE_RD.load(Ordering::SeqCst);
+    let mut buf = [0u8; 64];
+    // SAFETY: non-blocking read into a local buffer of that length.
+    while fd >= 0 && unsafe { libc::read(fd, buf.as_mut_ptr().cast(), buf.len()) } > 0 {}
+}
+
+/// A pidfd of `child`: readable once it has exited, so its exit wakes a `poll(2)`. `None`
+/// where the kernel lacks pidfd_open (before 5.3); callers then look with `try_wait`.
+fn pidfd(child: &Child) -> Option<OwnedFd> {
+    let pid = libc::pid_t::try_from(child.id()).ok()?;
+    // SAFETY: pidfd_open(pid, 0) takes no pointers; a fd it returns is ours to own.
+    let fd = unsafe { libc::syscall(libc::SYS_pidfd_open, pid, 0) };
+    // SAFETY: a non-negative return is a fresh fd.
+    (fd >= 0).then(|| unsafe { OwnedFd::from_raw_fd(fd as RawFd) })
+}
+
+/// What woke a [`poll_fds`] call (a stop signal shows in [`stop_requested`]).
+#[derive(Debug, Default, Clone, Copy)]
+struct Woke {
+    /// Bit `i`: fd `i` of the call is readable (or hung up).
+    ready: u64,
+}
+
+/// `poll(2)` on up to 63 fds plus the signal self-pipe, at most `timeout` (rounded up to 1 ms).
+/// EINTR counts as a wake-up with nothing ready.
+fn poll_fds(fds: &[RawFd], timeout: Duration) -> Woke {
+    let mut p = [libc::pollfd {
+        fd: -1,
+        events: libc::POLLIN,
+        revents: 0,
+    }; 64];
+    let n = fds.len().min(63);
+    for (slot, fd) in p.iter_mut().zip(&fds[..n]) {
+        slot.fd = *fd;
+    }
+    p[n].fd = WAKE_RD.load(Ordering::SeqCst);
+    let ms = timeout.as_micros().div_ceil(1000).min(i32::MAX as u128) as libc::c_int;
+    // SAFETY: `p[..=n]` are valid pollfds; negative fds are ignored by poll.
+    let r = unsafe { libc::poll(p.as_mut_ptr(), (n + 1) as libc::nfds_t, ms) };
+    let mut woke = Woke::default();
+    if r <= 0 {
+        return woke;
+    }
+    for (i, slot) in p[..n].iter().enumerate() {
+        if slot.revents != 0 {
+            woke.ready |= 1 << i;
+        }
+    }
+    if p[n].revents != 0 {
+        // A stop signal: the flag says so; the byte only woke us.
+        drain_wake_pipe();
+    }
+    woke
+}
+
+/// Waits for `child` to exit, at most `timeout`, waking early on a stop signal (see
+/// [`catch_stop_signals`]); `Ok(None)` when it still runs. Event driven with a pidfd; where
+/// the kernel has none, looks every 10 ms.
+pub fn wait_child_or_stop(
+    child: &mut Child,
+    timeout: Duration,
+) -> std::io::Result<Option<ExitStatus>> {
+    let fd = pidfd(child);
+    wait_exit(child, fd.as_ref(), timeout, true)
+}
+
+/// Waits at most `timeout` for `child` (whose pidfd is `fd`) to exit; with `stop_early` a
+/// stop signal ends the wait too.
+fn wait_exit(
+    child: &mut Child,
+    fd: Option<&OwnedFd>,
+    timeout: Duration,
+    stop_early: bool,
+) -> std::io::Result<Option<ExitStatus>> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(st) = child.try_wait()? {
+            return Ok(Some(st));
+        }
+        let left = deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() || (stop_early && stop_requested()) {
+            return Ok(None);
+        }
+        match fd {
+            Some(fd) => {
+                poll_fds(&[fd.as_raw_fd()], left);
+            }
+            None => std::thread::sleep(left.min(Duration::from_millis(10))),
+        }
+    }
 }
 
 /// A file in the run directory whose appearance stops the run as SIGINT does. The outer bench
@@ -146,6 +260,7 @@ struct Recorder {
     write_error: Option<String>,
     events: u64,
     joint_status: u64,
+    joint_commands: u64,
     session_id: i64,
     error_norm_m: Option<f64>,
     overruns: i64,
@@ -163,6 +278,8 @@ fn status_code(s: ExitStatus) -> i32 {
 struct Running {
     spec: ProcSpec,
     child: Child,
+    /// Readable once the child has exited; `None` on kernels without pidfd_open.
+    exit_fd: Option<OwnedFd>,
 }
 
 fn signal_group(child: &Child, sig: libc::c_int) {
@@ -188,9 +305,11 @@ fn spawn(spec: &ProcSpec, run_dir: &Path) -> Result<Running, String> {
         .process_group(0)
         .spawn()
         .map_err(|e| format!("starting {} ({}): {e}", spec.name, spec.program.display()))?;
+    let exit_fd = pidfd(&child);
     Ok(Running {
         spec: spec.clone(),
         child,
+        exit_fd,
     })
 }
 
@@ -201,17 +320,12 @@ fn stop_all(procs: &mut Vec<Running>, grace: Duration, exits: &mut Vec<(String, 
             Ok(Some(s)) => status_code(s),
             _ => {
                 signal_group(&p.child, libc::SIGINT);
-                let deadline = Instant::now() + grace;
-                loop {
-                    match p.child.try_wait() {
-                        Ok(Some(s)) => break status_code(s),
-                        Ok(None) if Instant::now() < deadline => {
-                            std::thread::sleep(Duration::from_millis(10))
-                        }
-                        _ => {
-                            signal_group(&p.child, libc::SIGKILL);
-                            break p.child.wait().map(status_code).unwrap_or(-1);
-                        }
+                // A second Ctrl-C does not cut the grace short.
+                match wait_exit(&mut p.child, p.exit_fd.as_ref(), grace, false) {
+                    Ok(Some(s)) => status_code(s),
+                    _ => {
+                        signal_group(&p.child, libc::SIGKILL);
+                        p.child.wait().map(status_code).unwrap_or(-1)
                     }
                 }
             }
@@ -318,6 +432,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         write_error: None,
         events: 0,
         joint_status: 0,
+        joint_commands: 0,
         session_id: 0,
         error_norm_m: None,
         overruns: 0,
@@ -338,6 +453,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             }
             r.events += 1;
             match recv.channel {
+                ch::HIL_JOINT_COMMAND => r.joint_commands += 1,
                 ch::HIL_JOINT_STATUS => {
                     r.joint_status += 1;
                     if let Ok(s) = JointStatus::decode(data) {
@@ -390,25 +506,6 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         }
         Ok(())
     };
-    let pump = |lcm: &mut lcm::Lcm| -> Result<(), String> {
-        // Drain everything pending before the per-iteration checks, so a slow machine (the
-        // UML guest, where each syscall is a ptrace round trip) keeps up with 1 kHz streams.
-        let mut wait = Duration::from_millis(20);
-        let mut r = Ok(false);
-        for _ in 0..1000 {
-            r = lcm.handle_timeout(wait);
-            if !matches!(r, Ok(true)) {
-                break;
-            }
-            wait = Duration::ZERO;
-        }
-        match r {
-            Ok(_) => Ok(()),
-            // A signal interrupts the wait (EINTR); the loop sees the stop flag next.
-            Err(_) if stop_requested() => Ok(()),
-            Err(e) => Err(format!("LCM: {e}")),
-        }
-    };
 
     let mut stop = StopCheck::new(&plan.run_dir);
     for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
@@ -416,8 +513,13 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     }
     let startup = Duration::from_secs_f64(plan.startup_timeout_s);
     let t_start = Instant::now();
+    // Each phase below: check, then sleep until the next event (LCM traffic, a child's exit, a
+    // stop signal, or the next look at the stop file).
+    let mut maybe_exited = true;
     while lock().joint_status == 0 {
-        check_children(procs, outcome)?;
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
         if stop.stop(t_start.elapsed().as_secs_f64()) {
             outcome.interrupted = true;
             return Ok(());
@@ -429,13 +531,17 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
                 names(procs)
             ));
         }
-        pump(&mut lcm)?;
+        maybe_exited = wait_events(&mut lcm, procs)?;
     }
+    let first_late = procs.len();
     for spec in plan.procs.iter().filter(|p| p.after_joint_status) {
         procs.push(spawn(spec, &plan.run_dir)?);
     }
+    maybe_exited = true;
     while plan.arm_when == ArmWhen::DrivesReady && !drives_ready(&lock().drives) {
-        check_children(procs, outcome)?;
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
         if stop.stop(t_start.elapsed().as_secs_f64()) {
             outcome.interrupted = true;
             return Ok(());
@@ -453,13 +559,21 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
                     .collect::<Vec<_>>()
             ));
         }
-        pump(&mut lcm)?;
+        maybe_exited = wait_events(&mut lcm, procs)?;
     }
-    // Give the controller a moment to subscribe before arming.
+    // Arm once the controller takes input: its first HIL_JOINT_COMMAND is out, so the plant or
+    // the bridge does not sit armed without commands. A process that never commands (a
+    // recording stand-in) delays arming by `ARM_AFTER_QUIET`. A stop request here is seen
+    // right after arming (ARM, then DISARM), as before this wait looked at the commands.
     let settle = Instant::now();
-    while settle.elapsed() < Duration::from_millis(300) {
-        check_children(procs, outcome)?;
-        pump(&mut lcm)?;
+    while procs.len() > first_late
+        && lock().joint_commands == 0
+        && settle.elapsed() < ARM_AFTER_QUIET
+    {
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
+        maybe_exited = wait_events(&mut lcm, procs)?;
     }
     let mut op_seq = 0;
     let mut operator = |lcm: &mut lcm::Lcm, command: i8| -> Result<(), String> {
@@ -485,6 +599,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         file,
     };
     let result = (|| {
+        let mut maybe_exited = true;
         loop {
             let elapsed = armed.elapsed().as_secs_f64();
             if elapsed >= plan.duration_s {
@@ -494,7 +609,9 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
                 outcome.interrupted = true;
                 return Ok(());
             }
-            check_children(procs, outcome)?;
+            if maybe_exited {
+                check_children(procs, outcome)?;
+            }
             if elapsed > 3.0 && lock().session_id == 0 {
                 return Err("not armed: HIL_JOINT_STATUS session_id still 0 3 s after ARM".into());
             }
@@ -511,7 +628,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             if let Some(e) = lock().write_error.clone() {
                 return Err(format!("writing the log: {e}"));
             }
-            pump(&mut lcm)?;
+            maybe_exited = wait_events(&mut lcm, procs)?;
             progress.show(elapsed, plan.duration_s, &lock());
         }
     })();
@@ -524,7 +641,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     let wind_down = Instant::now();
     let mut seen_at: Option<Instant> = None;
     loop {
-        let _ = pump(&mut lcm);
+        let _ = wait_events(&mut lcm, procs);
         if seen_at.is_none() && lock().disarm_seen {
             seen_at = Some(Instant::now());
         }
@@ -541,6 +658,49 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     outcome.events_logged = r.events;
     r.log.flush().map_err(|e| e.to_string())?;
     result
+}
+
+/// Arming waits for the first HIL_JOINT_COMMAND at most this long (after the drives are
+/// ready): the fixed settle time the supervisor had before it waited for the command
+/// (bench_sim's interrupt tests expect a run whose stand-in never commands to be armed by the
+/// time its log has grown to 50 kB).
+const ARM_AFTER_QUIET: Duration = Duration::from_millis(300);
+
+/// How long a wait may last without an event: the stop file is looked at this often, since
+/// nothing announces it (hostfs shows the host's writes to the guest but sends no inotify).
+const STOP_LOOK: Duration = Duration::from_millis(100);
+
+/// Sleeps until the next event: LCM traffic (then everything pending is handled, up to 1000
+/// messages, so the guest keeps up with the 1 kHz streams), a child's exit (its pidfd), a
+/// stop signal, or [`STOP_LOOK`]. Returns whether a child may have exited (a pidfd woke, or a
+/// child has none), so the callers `try_wait` only then.
+fn wait_events(lcm: &mut lcm::Lcm, procs: &[Running]) -> Result<bool, String> {
+    let mut fds = [-1; 16];
+    fds[0] = lcm.fileno();
+    let mut n = 1;
+    let mut blind = false;
+    for p in procs {
+        match &p.exit_fd {
+            Some(fd) if n < fds.len() => {
+                fds[n] = fd.as_raw_fd();
+                n += 1;
+            }
+            _ => blind = true,
+        }
+    }
+    let woke = poll_fds(&fds[..n], STOP_LOOK);
+    if woke.ready & 1 != 0 {
+        for _ in 0..1000 {
+            match lcm.handle_timeout(Duration::ZERO) {
+                Ok(true) => {}
+                Ok(false) => break,
+                // A signal interrupts liblcm's wait (EINTR); the caller sees the stop flag.
+                Err(_) if stop_requested() => break,
+                Err(e) => return Err(format!("LCM: {e}")),
+            }
+        }
+    }
+    Ok(blind || woke.ready & !1 != 0)
 }
 
 fn names(procs: &[Running]) -> String {
