@@ -408,6 +408,9 @@ struct Stats {
     publish_errors: u64,
     /// (lines, lost, bytes) of the candump log.
     candump: Option<(u64, u64, u64)>,
+    /// The core's zero-torque cycles of a stale command stream, and its safety stops.
+    watchdog_cycles: u64,
+    safety_stops: u64,
 }
 
 impl std::fmt::Display for Stats {
@@ -468,6 +471,11 @@ impl std::fmt::Display for Stats {
             self.lcm_rx.fragments,
             self.lcm_rx.overflow,
             self.publish_errors
+        )?;
+        writeln!(
+            f,
+            "watchdog          zero_torque_cycles {} safety_stops {}",
+            self.watchdog_cycles, self.safety_stops
         )?;
         if let Some((lines, lost, bytes)) = self.candump {
             writeln!(
@@ -742,6 +750,8 @@ fn cycle_thread(
             lcm_bad: 0,
             publish_errors: 0,
             candump: None,
+            watchdog_cycles: 0,
+            safety_stops: 0,
         },
         tx: (0..nb)
             .map(|_| Vec::with_capacity(can_linux::BATCH))
@@ -871,6 +881,8 @@ fn cycle_thread(
     if let Some(d) = io.dump.take() {
         c.stats.candump = Some(d.finish()?);
     }
+    c.stats.watchdog_cycles = bridge.counters().watchdog_cycles;
+    c.stats.safety_stops = bridge.counters().safety_stops;
     Ok(c.stats)
 }
 

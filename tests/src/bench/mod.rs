@@ -187,7 +187,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     let s = |p: &Path| abs(p).to_string_lossy().into_owned();
     // Every process uses its default LCM URL (lcm::DEFAULT_URL, udpm on the isolated lo).
     let url = lcm::DEFAULT_URL.to_string();
-    let controller = ProcSpec {
+    let mut controller = ProcSpec {
         name: "controller".into(),
         program: bin("controller")?,
         args: vec![s(&controller_cfg)],
@@ -214,19 +214,48 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                 )
             })?;
             need_file(&bridge_cfg, "bridge config")?;
+            let guest = crate::vcan::VcanEnv::new(Default::default())
+                .is_ok_and(|e| e.backend_name() == "uml");
+            let bridge_cfg = if guest {
+                guest_bridge_config(&bridge_cfg, &run_dir)?
+            } else {
+                bridge_cfg
+            };
+            // Priorities as in the hil-bridge vcan tests: the drives (the plant) above the
+            // bridge above the controller, all above the time-shared recorder.
+            // Every LCM message costs each receiving process ~5 syscalls in the guest (~40 us):
+            // the estimate and reference go out at 250 Hz, the truth at 100 Hz. The bridge
+            // stamps joint status in host time, virtual-drives its camera in simulated time:
+            // the controller places frames by arrival minus their own latency.
+            controller.args.extend(
+                [
+                    "--rt-priority",
+                    "50",
+                    "--publish-every",
+                    "4",
+                    "--camera-time",
+                    "arrival",
+                ]
+                .map(String::from),
+            );
             (
                 vec![
                     ProcSpec {
                         name: "virtual-drives".into(),
                         program: bin("virtual-drives")?,
-                        // The UML guest's 1 kHz timing has multi-millisecond tails; the
-                        // drives' default SYNC-loss limit of 3 cycles trips on them at boot.
+                        // The UML guest freezes whole for 40-55 ms when the host is busy
+                        // (see GUEST_WATCHDOG_US); the drives' default SYNC-loss limit of 3
+                        // cycles, and 50, trip on that.
                         args: vec![
                             s(&sc.plant),
                             "--ifaces".into(),
                             "vcan0,vcan1".into(),
                             "--sync-loss-cycles".into(),
-                            "20".into(),
+                            "100".into(),
+                            "--rt-priority".into(),
+                            "60".into(),
+                            "--truth-every".into(),
+                            "10".into(),
                         ],
                         after_joint_status: false,
                     },
@@ -240,6 +269,8 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                             s(&bridge_cfg),
                             "--candump".into(),
                             s(&run_dir.join(CANDUMP_LOG)),
+                            "--rt-priority".into(),
+                            "70".into(),
                         ],
                         after_joint_status: false,
                     },
@@ -265,6 +296,44 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     std::fs::write(run_dir.join(PLAN_JSON), text)?;
     std::fs::copy(&sc.source, run_dir.join("scenario.toml"))?;
     Ok((sc, plan))
+}
+
+/// Watchdog of hil-bridge in the UML guest [us]: zero torque, quick stop. The guest freezes
+/// whole for 40-55 ms about once a second while the host runs other work (measured in bench
+/// runs beside two rustc: SYNC gaps of 41-53 ms; the host's RT throttling of the FIFO guest),
+/// and after a freeze the bridge runs before the controller can answer. 20 ms gives zero
+/// torque for the cycle or two until the controller's next command; a quick stop needs a
+/// command stream gone for 100 ms. The 3/5 ms of `hil-bridge/bridge.toml` are covered under
+/// simulated time in hil-bridge's tests; the bridge's exit stats count the zero-torque cycles.
+pub const GUEST_WATCHDOG_US: (u64, u64) = (20_000, 100_000);
+
+/// Writes `bridge.toml` into the run directory: the scenario's bridge config with the guest
+/// watchdog ([`GUEST_WATCHDOG_US`]); returns its path.
+fn guest_bridge_config(src: &Path, run_dir: &Path) -> anyhow::Result<PathBuf> {
+    let text = std::fs::read_to_string(src)
+        .map_err(|e| anyhow::anyhow!("bridge config {}: {e}", src.display()))?;
+    let mut t: toml::Table = toml::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("bridge config {}: {e}", src.display()))?;
+    let timeouts = t
+        .entry("timeouts")
+        .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+    let toml::Value::Table(timeouts) = timeouts else {
+        anyhow::bail!("bridge config {}: `timeouts` is not a table", src.display());
+    };
+    let (zero, stop) = GUEST_WATCHDOG_US;
+    timeouts.insert("watchdog_us".into(), toml::Value::Integer(zero as i64));
+    timeouts.insert(
+        "watchdog_quick_stop_us".into(),
+        toml::Value::Integer(stop as i64),
+    );
+    let out = run_dir.join("bridge.toml");
+    let header = format!(
+        "# {} with the UML guest's watchdog (tests/src/bench/mod.rs, GUEST_WATCHDOG_US)\n",
+        src.display()
+    );
+    std::fs::write(&out, header + &toml::to_string(&t)?)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+    Ok(out)
 }
 
 /// Prints the complete lines of `path` past byte `from`; returns the new offset.
@@ -339,6 +408,7 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
         Topology::Hil => {
             let opts = crate::vcan::VcanOptions {
                 timeout: Duration::from_secs_f64(plan.duration_s + plan.startup_timeout_s + 60.0),
+                rt_priority: Some(10),
                 ..Default::default()
             };
             let env = crate::vcan::VcanEnv::new(opts)?;

@@ -20,6 +20,21 @@ pub enum GraspOrientation {
     FromFirstMeasurement,
 }
 
+/// Which clock a camera frame's `capture_utime` is read in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraTime {
+    /// As sent: the camera stamps in the joint status's clock (sim topology: both are the
+    /// plant's simulated time; a real cell: both host time).
+    #[default]
+    Capture,
+    /// Arrival minus the frame's own latency (publish - capture): for a camera whose clock
+    /// is not the joint status's, as over hil, where the bridge stamps host time and
+    /// virtual-drives' camera the simulated time (which falls behind at every missed SYNC).
+    /// Off by the transport delay (~0.1 ms in the guest) against a 33 ms latency.
+    Arrival,
+}
+
 /// `[runtime]` table.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -45,6 +60,8 @@ pub struct RuntimeConfig {
     /// to it, and the planar controller cuts that ray with this plane (Fig 9's beacon).
     #[serde(default)]
     pub psd_plane_z_m: Option<f64>,
+    #[serde(default)]
+    pub camera_time: CameraTime,
 }
 
 fn default_stale_ms() -> f64 {

@@ -29,7 +29,7 @@ use controller::core::{Controller, ControllerInputs, ControllerOutputs};
 use controller::kvs::optimal::OptimalKvsCounters;
 use controller::vsdc::CameraMeasurement;
 
-use crate::config::{BinConfig, GraspOrientation};
+use crate::config::{BinConfig, CameraTime, GraspOrientation};
 use crate::planar::{PlanarController, PlanarMeasurement};
 
 /// Most joints of a supported robot (the 6-DOF arm); the planar arm uses the first two.
@@ -56,6 +56,10 @@ pub struct RawStatus {
 #[derive(Clone, Copy, Debug)]
 struct RawCamera {
     capture_utime: i64,
+    /// The sensor's own publish minus capture time [us] (a difference: clock-independent).
+    latency_us: i64,
+    /// Monotonic time the frame was taken off the socket [us].
+    arrived_mono_us: i64,
     valid: bool,
     position: [f64; 3],
     orientation: [f64; 4],
@@ -104,6 +108,37 @@ pub struct NodeCounters {
     pub not_lcm: u64,
     /// Own-socket input only: datagrams the kernel dropped while the socket buffer was full.
     pub rx_overflow: u64,
+    /// Sessions whose law had to be built in their first armed cycle (no spare was ready:
+    /// re-armed without an unarmed cycle in between).
+    pub laws_built_armed: u64,
+}
+
+/// Runs `f` with this thread one SCHED_FIFO priority lower, when it runs SCHED_FIFO above 1;
+/// threads `f` spawns inherit that priority. Restores the priority after.
+fn below_own_priority<T>(f: impl FnOnce() -> T) -> T {
+    let mut p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: queries and sets the calling thread's own scheduling with a valid param.
+    let fifo = unsafe {
+        libc::sched_getscheduler(0) == libc::SCHED_FIFO && libc::sched_getparam(0, &mut p) == 0
+    };
+    if !fifo || p.sched_priority <= 1 {
+        return f();
+    }
+    let lower = libc::sched_param {
+        sched_priority: p.sched_priority - 1,
+    };
+    // SAFETY: as above; lowering one's own priority is always permitted.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &lower) };
+    let r = f();
+    // SAFETY: back to the priority this thread had a moment ago.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } != 0 {
+        eprintln!(
+            "controller: cannot restore SCHED_FIFO {} ({})",
+            p.sched_priority,
+            std::io::Error::last_os_error()
+        );
+    }
+    r
 }
 
 /// Compute-time histogram, 1 us bins up to 5 ms (fixed size: no allocation).
@@ -197,6 +232,8 @@ fn raw_status(m: &JointStatus, n: usize) -> RawStatus {
 fn raw_camera(m: &CameraMsg) -> RawCamera {
     RawCamera {
         capture_utime: m.capture_utime,
+        latency_us: m.publish_utime - m.capture_utime,
+        arrived_mono_us: 0,
         valid: m.valid,
         position: m.position,
         orientation: m.orientation,
@@ -216,12 +253,23 @@ pub struct ControllerNode {
     /// Joints of the model (6 or 2), the length of every joint array on the wire.
     n: usize,
     ctl: Option<Law>,
+    /// The law the next session starts with, built while no session runs: building one
+    /// (model copy, QP set-up, worker thread) took 1.7-2.2 ms in the UML guest, longer than a
+    /// cycle, and it used to happen in the first armed cycle.
+    spare: Option<Law>,
+    /// The previous session's law, dropped (its worker joined) in an unarmed cycle.
+    retired: Option<Law>,
     session: i64,
     rx_status: Receiver<RawStatus>,
     rx_camera: Receiver<RawCamera>,
     overflow: Receiver<()>,
     /// Newest status and the monotonic time it arrived [us].
     latest: Option<(RawStatus, i64)>,
+    /// How late this process woke beyond one period since the newest status arrived [us]:
+    /// not counted in that status's age. When the whole machine freezes (the UML guest under
+    /// host load, 20-55 ms) the plant froze too; the status is then not stale, and calling
+    /// it so gave several cycles of zero torque after every freeze.
+    own_late_us: i64,
     /// Lockstep: status seq answered last.
     answered: Option<i64>,
     pending_camera: Option<RawCamera>,
@@ -245,6 +293,29 @@ pub struct ControllerNode {
     /// Compute times of the current status window, for its p50/p99.
     window_compute: Histogram,
     gate: Gate,
+    pub transitions: Transitions,
+}
+
+/// Gate changes, kept for the exit summary instead of printed when they happen: the first
+/// armed cycle is one of them, and in the UML guest a write to the log on the host
+/// filesystem can block the whole guest for milliseconds.
+pub struct Transitions {
+    kept: [(u64, Gate, Gate); 64],
+    pub count: usize,
+}
+
+impl Transitions {
+    fn record(&mut self, cycle: u64, from: Gate, to: Gate) {
+        if let Some(slot) = self.kept.get_mut(self.count) {
+            *slot = (cycle, from, to);
+        }
+        self.count += 1;
+    }
+
+    /// The kept changes as (cycle, from, to), oldest first.
+    pub fn kept(&self) -> &[(u64, Gate, Gate)] {
+        &self.kept[..self.count.min(self.kept.len())]
+    }
 }
 
 fn push<T>(tx: &Sender<T>, otx: &Sender<()>, m: T) {
@@ -262,8 +333,8 @@ impl ControllerNode {
         let model = Model::from_robot_dir(&cfg.robot_dir)
             .with_context(|| format!("runtime.robot_dir: loading {}", cfg.robot_dir.display()))?;
         let n = model.nv();
-        // Build once now so a bad config fails at start, not at arming.
-        drop(Self::build_law(&model, &cfg)?);
+        // Built now, so a bad config fails at start and the first session starts at once.
+        let spare = Some(Self::build_law(&model, &cfg)?);
         let camera_frame = model
             .frame_id(&cfg.controller.camera_frame)
             .context("camera_frame")?;
@@ -320,11 +391,14 @@ impl ControllerNode {
             model,
             n,
             ctl: None,
+            spare,
+            retired: None,
             session: 0,
             rx_status,
             rx_camera,
             overflow,
             latest: None,
+            own_late_us: 0,
             answered: None,
             pending_camera: None,
             r_grasp: None,
@@ -360,6 +434,10 @@ impl ControllerNode {
             compute: Histogram::new(),
             window_compute: Histogram::new(),
             gate: Gate::NoStatus,
+            transitions: Transitions {
+                kept: [(0, Gate::NoStatus, Gate::NoStatus); 64],
+                count: 0,
+            },
             cfg,
         })
     }
@@ -393,8 +471,16 @@ impl ControllerNode {
         }
     }
 
-    /// The law for the model's joint count (allocates: once per session).
+    /// The law for the model's joint count (allocates, spawns the QP worker of the optimal
+    /// law: never in an armed cycle). The worker is spawned while this thread runs one
+    /// SCHED_FIFO step below its own priority (threads inherit it), so a QP solve never
+    /// delays the 1 kHz thread but still preempts time-shared work such as the bench's log
+    /// recorder.
     fn build_law(model: &Model, cfg: &BinConfig) -> anyhow::Result<Law> {
+        below_own_priority(|| Self::build_law_here(model, cfg))
+    }
+
+    fn build_law_here(model: &Model, cfg: &BinConfig) -> anyhow::Result<Law> {
         match model.nv() {
             6 => Ok(Law::Arm(Box::new(Controller::new(
                 model.clone(),
@@ -463,11 +549,25 @@ impl ControllerNode {
         while let Ok(s) = self.rx_status.try_recv() {
             fresh |= self.answered != Some(s.seq);
             self.latest = Some((s, now_mono_us));
+            self.own_late_us = 0;
         }
         while let Ok(c) = self.rx_camera.try_recv() {
-            self.pending_camera = Some(c);
+            self.pending_camera = Some(RawCamera {
+                arrived_mono_us: now_mono_us,
+                ..c
+            });
         }
         fresh
+    }
+
+    /// With `CameraTime::Arrival`, the frame's capture time in the joint status clock: its
+    /// arrival there minus its own latency (publish - capture). `status` arrived at `at`.
+    fn restamp(&self, mut c: RawCamera, status: &RawStatus, at: i64) -> RawCamera {
+        if self.cfg.runtime.camera_time == CameraTime::Arrival {
+            let arrival = status.utime + (c.arrived_mono_us - at);
+            c.capture_utime = arrival - c.latency_us.max(0);
+        }
+        c
     }
 
     fn convert_camera(&self, c: &RawCamera) -> CameraMeasurement {
@@ -506,6 +606,12 @@ impl ControllerNode {
         Some(UnitQuaternion::from_rotation_matrix(
             &Rotation3::from_matrix_unchecked(p.rot),
         ))
+    }
+
+    /// This cycle's wake-up came `late_us` after its deadline (real time): lateness beyond
+    /// one period is this process's own stall, not the plant's silence (see `own_late_us`).
+    pub fn woke_late(&mut self, late_us: i64, period_us: i64) {
+        self.own_late_us += (late_us - period_us).max(0);
     }
 
     /// Real-time cycle at monotonic time `now_mono_us`: take what arrived, command.
@@ -550,7 +656,7 @@ impl ControllerNode {
         if s.session_id == 0 || !s.enabled {
             return Gate::NotArmed;
         }
-        let age_ms = (now_mono_us - at) as f64 * 1e-3;
+        let age_ms = (now_mono_us - at - self.own_late_us).max(0) as f64 * 1e-3;
         if !lockstep && age_ms > self.cfg.runtime.stale_status_ms {
             return Gate::Stale;
         }
@@ -576,17 +682,38 @@ impl ControllerNode {
         let mut gate = self.gate(now_mono_us, lockstep);
         let (status, at) = self.latest.unwrap_or_default();
         if gate == Gate::Running && status.session_id != self.session {
-            // New session: a fresh controller (allocates once per arming, not per cycle).
-            self.ctl = Some(Self::build_law(&self.model, &self.cfg)?);
+            // New session: a fresh controller, built beforehand (see `spare`).
+            let law = match self.spare.take() {
+                Some(law) => law,
+                None => {
+                    self.counters.laws_built_armed += 1;
+                    Self::build_law(&self.model, &self.cfg)?
+                }
+            };
+            if let Some(old) = self.ctl.replace(law) {
+                self.retired = Some(old);
+            }
             self.session = status.session_id;
             self.r_grasp = None;
             self.pending_camera = None;
+        } else if matches!(gate, Gate::NotArmed | Gate::NoStatus)
+            && (self.spare.is_none() || self.retired.is_some())
+        {
+            // No session runs: the bridge sends zero torque and watches no command stream, so
+            // this cycle may be slow. Join the old worker and build the next session's law.
+            self.retired = None;
+            if self.spare.is_none() {
+                self.spare = Some(Self::build_law(&self.model, &self.cfg)?);
+            }
         }
         let mut torque = false;
         if gate == Gate::Running {
             // Plant time now: the status time plus how long ago it arrived.
             let now_us = status.utime + (now_mono_us - at).max(0);
-            let raw = self.pending_camera.take();
+            let raw = self
+                .pending_camera
+                .take()
+                .map(|c| self.restamp(c, &status, at));
             match self.ctl.take() {
                 Some(Law::Arm(mut ctl)) => {
                     let mut measurement = None;
@@ -639,10 +766,8 @@ impl ControllerNode {
             Gate::Fault => self.counters.faults += 1,
         }
         if gate != self.gate {
-            eprintln!(
-                "controller: {:?} -> {:?} (cycle {})",
-                self.gate, gate, self.counters.cycles
-            );
+            self.transitions
+                .record(self.counters.cycles, self.gate, gate);
             self.gate = gate;
         }
         self.seq += 1;
@@ -811,7 +936,40 @@ impl ControllerNode {
 
 #[cfg(test)]
 mod tests {
-    use super::Histogram;
+    use super::*;
+
+    /// Over hil the bridge stamps host time and the camera simulated time: with `arrival` a
+    /// frame is placed at its arrival in the status clock minus its own latency.
+    #[test]
+    fn arrival_camera_time_restamps_into_the_status_clock() {
+        let path = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+            .join("configs/m16ib_constrained.toml");
+        let mut cfg = crate::config::load(&path).unwrap();
+        let mut lcm = Lcm::memq().unwrap();
+        let msg = CameraMsg {
+            capture_utime: 1_000,
+            publish_utime: 34_000,
+            ..Default::default()
+        };
+        let frame = RawCamera {
+            arrived_mono_us: 9_000_400,
+            ..raw_camera(&msg)
+        };
+        // The status: host time 5 s, taken off the socket at monotonic 9 s.
+        let status = RawStatus {
+            utime: 5_000_000,
+            ..Default::default()
+        };
+        let node = ControllerNode::new(&mut lcm, cfg.clone(), None).unwrap();
+        assert_eq!(node.restamp(frame, &status, 9_000_000).capture_utime, 1_000);
+        cfg.runtime.camera_time = CameraTime::Arrival;
+        let node = ControllerNode::new(&mut lcm, cfg, None).unwrap();
+        // 5 s + 400 us after the status, minus 33 ms of latency.
+        assert_eq!(
+            node.restamp(frame, &status, 9_000_000).capture_utime,
+            5_000_400 - 33_000
+        );
+    }
 
     #[test]
     fn histogram_quantiles_are_bin_upper_edges() {

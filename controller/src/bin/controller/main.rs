@@ -16,7 +16,8 @@
 //! the exit summary prints p50/p99/max over the whole run. Known limits: in lockstep a camera
 //! frame the plant publishes right after a status may reach the next cycle instead (it carries
 //! its capture time, so VSDC places it correctly, but runs over udpm are not bit-for-bit
-//! repeatable). The law is rebuilt (allocating) once per arming session, never inside one.
+//! repeatable). Each arming session gets a fresh law, built (allocating, QP worker spawned)
+//! before the session in an unarmed cycle or at start-up, never in an armed cycle.
 
 mod config;
 mod edge;
@@ -59,14 +60,27 @@ struct Args {
     /// instead of the process's own socket on the group; for comparison and as a fallback.
     #[arg(long)]
     liblcm_input: bool,
+    /// Publish HIL_KVS_REFERENCE / HIL_TARGET_ESTIMATE every N-th running cycle, overriding
+    /// the config's `runtime.publish_decimation` (the hil bench in the UML guest thins them:
+    /// each message costs every receiving process syscalls there).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    publish_every: Option<u32>,
+    /// Clock of the camera's capture times, overriding the config's `runtime.camera_time`.
+    #[arg(long, value_enum)]
+    camera_time: Option<config::CameraTime>,
 }
 
-/// SCHED_FIFO and mlockall for this thread; each refusal is reported, not fatal.
+/// SCHED_FIFO, glibc heap tunables and mlockall for this thread; each refusal is reported, not
+/// fatal. Called before anything is built: in the UML guest the FIFO bridge and drives left a
+/// time-shared start-up starved (3.7 s from exec to the first cycle, measured), and with
+/// `M_MMAP_MAX` 0 and `M_TRIM_THRESHOLD` -1 the heap comes from `brk` pages that stay mapped
+/// and locked, so a freed and re-grown buffer (the QP worker's) never faults again. One arena
+/// (`M_ARENA_MAX` 1): the worker's allocations do not map a second, 64 MiB-reserved arena.
 fn make_realtime(priority: i32) {
     let p = libc::sched_param {
         sched_priority: priority.clamp(1, 99),
     };
-    // SAFETY: plain syscalls on the calling thread with valid arguments.
+    // SAFETY: plain syscalls and glibc calls on the calling thread with valid arguments.
     unsafe {
         if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
             eprintln!(
@@ -77,15 +91,33 @@ fn make_realtime(priority: i32) {
         } else {
             eprintln!("controller: SCHED_FIFO priority {}", p.sched_priority);
         }
+        let tunables = [
+            (libc::M_MMAP_MAX, 0, "M_MMAP_MAX 0"),
+            (libc::M_TRIM_THRESHOLD, -1, "M_TRIM_THRESHOLD -1"),
+            (libc::M_ARENA_MAX, 1, "M_ARENA_MAX 1"),
+        ];
+        for (param, value, name) in tunables {
+            if libc::mallopt(param, value) != 1 {
+                eprintln!("controller: mallopt({name}) refused");
+            }
+        }
         if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) != 0 {
             eprintln!(
                 "controller: mlockall not permitted ({}); pages may fault in the loop",
                 std::io::Error::last_os_error()
             );
         } else {
+            prefault_stack();
             eprintln!("controller: memory locked");
         }
     }
+}
+
+/// Touches 256 KiB of this thread's stack once, so the cycle's deeper calls (QP fallback,
+/// RNEA) do not fault stack pages in under MCL_FUTURE mid-cycle.
+fn prefault_stack() {
+    let mut buf = [0u8; 256 * 1024];
+    std::hint::black_box(&mut buf);
 }
 
 /// Set by SIGINT / SIGTERM: the loop ends at the next cycle and the summary is printed.
@@ -145,7 +177,16 @@ fn main() {
 fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     install_signal_handlers();
-    let cfg = config::load(&args.config)?;
+    if let (Mode::Realtime, Some(p)) = (args.mode, args.rt_priority) {
+        make_realtime(p);
+    }
+    let mut cfg = config::load(&args.config)?;
+    if let Some(n) = args.publish_every {
+        cfg.runtime.publish_decimation = n;
+    }
+    if let Some(t) = args.camera_time {
+        cfg.runtime.camera_time = t;
+    }
     // udpm: input on our own socket (one recvmmsg per cycle, no liblcm receive thread); liblcm
     // only publishes. Other providers (memq://): liblcm subscriptions.
     let udpm = match UdpmUrl::parse(&args.lcm_url) {
@@ -172,13 +213,17 @@ fn run() -> anyhow::Result<()> {
         args.lcm_url
     );
     match args.mode {
-        Mode::Realtime => {
-            if let Some(p) = args.rt_priority {
-                make_realtime(p);
-            }
-            realtime(&mut lcm, &mut node, cycles)?
-        }
+        Mode::Realtime => realtime(&mut lcm, &mut node, cycles)?,
         Mode::Lockstep => lockstep(&mut lcm, &mut node, cycles)?,
+    }
+    for (cycle, from, to) in node.transitions.kept() {
+        eprintln!("controller: {from:?} -> {to:?} (cycle {cycle})");
+    }
+    if node.transitions.count > node.transitions.kept().len() {
+        eprintln!(
+            "controller: {} more gate changes not kept",
+            node.transitions.count - node.transitions.kept().len()
+        );
     }
     let h = &node.compute;
     eprintln!(
@@ -196,16 +241,29 @@ fn run() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// 1 kHz on absolute deadlines for `cycles` periods of wall time. A wake-up a period or more
+/// late (a stall of this process or the whole machine) skips the lost slots instead of running
+/// them back to back: a burst of catch-up cycles would step the law faster than time passes.
 fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyhow::Result<()> {
     const PERIOD_NS: i64 = 1_000_000;
     let mut deadline = monotonic_ns();
-    for _ in 0..cycles {
+    let end = deadline.saturating_add(
+        i64::try_from(cycles)
+            .unwrap_or(i64::MAX)
+            .saturating_mul(PERIOD_NS),
+    );
+    while deadline < end {
         if stopping() {
             break;
         }
         deadline += PERIOD_NS;
         sleep_until_ns(deadline);
         let start = monotonic_ns();
+        let late = start - deadline;
+        node.woke_late(late / 1000, PERIOD_NS / 1000);
+        if late >= PERIOD_NS {
+            deadline += late / PERIOD_NS * PERIOD_NS;
+        }
         match node.realtime_cycle(lcm, start / 1000) {
             // A signal may interrupt liblcm's wait: that is the stop request, not an error.
             Err(_) if stopping() => break,
@@ -322,6 +380,94 @@ mod tests {
                 "{m:?}"
             );
         }
+    }
+
+    /// A session starts on a law built before it: the first armed cycle allocates nothing (no
+    /// QP set-up, no worker spawn), also after a disarm; only a re-arm straight from one
+    /// session into the next, with no unarmed cycle between, builds in an armed cycle.
+    #[test]
+    fn sessions_start_on_a_prebuilt_law() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_constrained.toml");
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
+        let mut st = JointStatus {
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        let mut k = 0;
+        // Allocations of each cycle, for statuses of these sessions in turn.
+        let mut run = |lcm: &mut lcm::Lcm, node: &mut ControllerNode, sessions: &[i64]| {
+            let mut allocs = Vec::new();
+            for &session in sessions {
+                k += 1;
+                st.seq = k;
+                st.utime = k * 1000;
+                st.session_id = session;
+                lcm.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
+                allocs.push(alloc_counter::count(|| {
+                    node.realtime_cycle(lcm, k * 1000).unwrap()
+                }));
+            }
+            allocs
+        };
+        run(&mut lcm, &mut node, &[0, 0]);
+        let first = run(&mut lcm, &mut node, &[7, 7, 7]);
+        assert_eq!(
+            first,
+            [0, 0, 0],
+            "allocations per cycle of the first session"
+        );
+        // Disarmed: the first unarmed cycle joins the old worker and builds the next law.
+        let unarmed = run(&mut lcm, &mut node, &[0, 0]);
+        assert!(unarmed[0] > 0 && unarmed[1] == 0, "{unarmed:?}");
+        let second = run(&mut lcm, &mut node, &[8, 8]);
+        assert_eq!(
+            second,
+            [0, 0],
+            "allocations per cycle of the second session"
+        );
+        assert_eq!(node.counters().laws_built_armed, 0);
+        run(&mut lcm, &mut node, &[9]);
+        let c = node.counters();
+        assert_eq!((c.laws_built_armed, c.running), (1, 6), "{c:?}");
+    }
+
+    /// A freeze of the whole machine is not a silent plant: lateness of this process beyond a
+    /// period is left out of the status age; a status that stays away is still stale.
+    #[test]
+    fn own_stall_does_not_make_the_status_stale() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
+        let st = JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        };
+        lcm.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
+        node.realtime_cycle(&mut lcm, 0).unwrap();
+        // Woke 34 ms late (stale bound 5 ms): the status is 35 ms old, 1 ms of it awake.
+        node.woke_late(34_000, 1000);
+        node.realtime_cycle(&mut lcm, 35_000).unwrap();
+        assert_eq!(node.counters().running, 2);
+        // On time from then on: 4 ms awake is within the bound, 6 ms is not.
+        node.realtime_cycle(&mut lcm, 38_000).unwrap();
+        assert_eq!(node.counters().running, 3);
+        node.realtime_cycle(&mut lcm, 41_000).unwrap();
+        let c = node.counters();
+        assert_eq!((c.running, c.stale), (3, 1), "{c:?}");
     }
 
     /// A PSD frame carries no range: the 6-DOF law drops it, counts it, and keeps running.
