@@ -730,3 +730,44 @@ pub fn write_outcome(run_dir: &Path, o: &Outcome) -> Result<PathBuf, String> {
     std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(p)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_child_exit_ends_the_wait_with_its_status() {
+        let mut c = Command::new("sh").args(["-c", "exit 3"]).spawn().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
+        assert_eq!(st.map(status_code), Some(3));
+    }
+
+    #[test]
+    fn a_running_child_is_still_running_at_the_timeout() {
+        let mut c = Command::new("sleep").arg("30").spawn().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_millis(20)).unwrap();
+        assert!(st.is_none(), "{st:?}");
+        c.kill().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
+        // SIGKILL: 128 + 9.
+        assert_eq!(st.map(status_code), Some(137));
+    }
+
+    #[test]
+    fn poll_reports_which_fd_is_readable() {
+        let mut fds = [-1; 2];
+        // SAFETY: pipe writes two fds into the array.
+        assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
+        // SAFETY: both fds are ours from here on.
+        let (rd, wr) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+        let idle = poll_fds(&[-1, rd.as_raw_fd()], Duration::ZERO);
+        assert_eq!(idle.ready, 0);
+        // SAFETY: one byte from a local buffer into our pipe.
+        assert_eq!(
+            unsafe { libc::write(wr.as_raw_fd(), [7u8].as_ptr().cast(), 1) },
+            1
+        );
+        let woke = poll_fds(&[-1, rd.as_raw_fd()], Duration::from_secs(30));
+        assert_eq!(woke.ready, 0b10);
+    }
+}
