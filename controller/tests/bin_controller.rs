@@ -184,6 +184,28 @@ fn collect<M: lcmtypes::Message + Send + 'static>(lcm: &mut Lcm, channel: &str) 
     got
 }
 
+/// The controller's output as a lockstep test records it.
+struct Recorded {
+    commands: Shared<JointCommand>,
+    references: Shared<KvsReference>,
+    statuses: Shared<ControllerStatus>,
+}
+
+/// The plant of `scenario`, armed, on a fresh handle of the test's group, and the recorders of
+/// what the controller publishes.
+fn armed_plant(scenario: &Scenario) -> (Lcm, PlantNode, Recorded) {
+    let mut sim = Simulation::from_scenario(scenario).unwrap();
+    sim.operator(Operator::Arm);
+    let mut lcm = Lcm::open(URL).unwrap();
+    let node = PlantNode::new(&mut lcm, sim).unwrap();
+    let rec = Recorded {
+        commands: collect(&mut lcm, channels::HIL_JOINT_COMMAND),
+        references: collect(&mut lcm, channels::HIL_KVS_REFERENCE),
+        statuses: collect(&mut lcm, channels::HIL_CONTROLLER_STATUS),
+    };
+    (lcm, node, rec)
+}
+
 /// Dispatches every message that reached `lcm` before this call: publishes a marker and
 /// handles traffic until it comes back (udpm hands a handle its own publishes, in order with
 /// the others), within 10 s.
@@ -258,13 +280,7 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
     let limits: Vec<f64> = model.torque_limits().collect();
     let arm = AnthropomorphicArm::new(&model, "tool0").unwrap();
 
-    let mut lcm = Lcm::open(URL).unwrap();
-    let mut sim = Simulation::from_scenario(&swinging_scenario()).unwrap();
-    sim.operator(Operator::Arm);
-    let mut node = PlantNode::new(&mut lcm, sim).unwrap();
-    let commands = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
-    let references = collect::<KvsReference>(&mut lcm, channels::HIL_KVS_REFERENCE);
-    let statuses = collect::<ControllerStatus>(&mut lcm, channels::HIL_CONTROLLER_STATUS);
+    let (mut lcm, mut node, rec) = armed_plant(&swinging_scenario());
     let mut dist = Vec::with_capacity(steps);
     let (k, status, err) = run_lockstep(&mut lcm, &mut node, &cfg, steps, |node| {
         let truth = node.sim().truth().pose.translation.vector;
@@ -275,7 +291,7 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
     });
     assert_eq!(k, steps, "plant stepped {k} of {steps}; controller: {err}");
     assert!(status.success(), "controller: {err}");
-    let commands = commands.lock().unwrap();
+    let commands = rec.commands.lock().unwrap();
     // Commands as the plant saw them: (mode, max |tau| / limit, all finite).
     let seen: Vec<(i8, f64, bool)> = commands
         .iter()
@@ -314,7 +330,8 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
         .collect();
     let mut matched = 0;
     let mut demand_worst = 0.0f64;
-    for (seq, d) in references
+    for (seq, d) in rec
+        .references
         .lock()
         .unwrap()
         .iter()
@@ -356,7 +373,7 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
             .unwrap_or_else(|| panic!("no QP counters in: {err}"));
         assert!(applied >= 80, "plans applied {applied}");
         assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
-        let st = statuses.lock().unwrap();
+        let st = rec.statuses.lock().unwrap();
         let last = st.last().expect("controller_status");
         assert_eq!(last.qp_status, ControllerStatus::QP_SOLVED, "{last:?}");
         assert!(last.qp_iterations > 0, "{last:?}");
@@ -404,13 +421,7 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
     let tip = model.frame_id("tip").unwrap();
     let scenario = Scenario::load(&root().join("sim-plant/scenarios/planar2dof_beacon.toml"))
         .expect("planar scenario");
-    let mut sim = Simulation::from_scenario(&scenario).unwrap();
-    sim.operator(Operator::Arm);
-    let mut lcm = Lcm::open(URL).unwrap();
-    let mut node = PlantNode::new(&mut lcm, sim).unwrap();
-    let cmds = collect::<JointCommand>(&mut lcm, channels::HIL_JOINT_COMMAND);
-    let refs = collect::<KvsReference>(&mut lcm, channels::HIL_KVS_REFERENCE);
-    let statuses = collect::<ControllerStatus>(&mut lcm, channels::HIL_CONTROLLER_STATUS);
+    let (mut lcm, mut node, rec) = armed_plant(&scenario);
     // Tip-to-beacon distance in the arm's plane after each plant step [m].
     let mut dist = Vec::with_capacity(steps);
     let (_, status, err) = run_lockstep(&mut lcm, &mut node, &cfg, steps, |node| {
@@ -430,7 +441,7 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
         dist.len()
     );
     assert!(status.success(), "controller: {err}");
-    let (cmds, refs) = (cmds.lock().unwrap(), refs.lock().unwrap());
+    let (cmds, refs) = (rec.commands.lock().unwrap(), rec.references.lock().unwrap());
     assert!(
         cmds.iter()
             .all(|c| c.num_joints == 2 && c.tau_motor.len() == 2)
@@ -518,7 +529,7 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
     assert!(applied >= 80, "plans applied {applied}");
     assert!(err.contains("camera_dropped: 0"), "{err}");
     // controller_status at 10 Hz: compute percentiles and the QP's iterations.
-    let statuses = statuses.lock().unwrap();
+    let statuses = rec.statuses.lock().unwrap();
     assert!(statuses.len() >= 25, "{} statuses", statuses.len());
     let last = statuses.last().unwrap();
     println!("planar last controller_status: {last:?}");

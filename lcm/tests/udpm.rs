@@ -4,12 +4,12 @@
 
 mod common;
 
-use common::{Sample, joint_status, record_utimes, require_tool};
+use common::{Sample, joint_status, record_utimes};
 use lcm::Lcm;
 use lcm::log::LogReader;
 use lcmtypes::channels::HIL_JOINT_STATUS;
 use lcmtypes::hil::{JointCommand, JointStatus};
-use netns_reexec::reexec;
+use netns_reexec::{reexec, require_tool};
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
 use std::path::Path;
 use std::sync::{Arc, Mutex};

@@ -43,8 +43,9 @@ pub fn in_netns(test: &str) -> bool {
     std::env::var(ENV).is_ok_and(|v| v == test)
 }
 
-/// Panics naming `tool` and the set-up script when it is not on PATH (tests never skip).
-fn require_tool(tool: &str) {
+/// Panics naming `tool` and the set-up script when it is not on PATH (tests never skip);
+/// for the other tools a namespaced test runs, too.
+pub fn require_tool(tool: &str) {
     let found = std::env::var_os("PATH")
         .map(|p| std::env::split_paths(&p).any(|d| d.join(tool).is_file()))
         .unwrap_or(false);

@@ -1,5 +1,5 @@
-//! Shared test helpers: hand-written message types, the tool check and the checks every
-//! written log must pass. (The network-namespace re-exec is `netns_reexec`.)
+//! Shared test helpers: hand-written message types and the checks every written log must
+//! pass. (The network-namespace re-exec and the tool check are `netns_reexec`'s.)
 #![allow(dead_code)]
 
 use lcmtypes::{DecodeError, EncodeError, Message};
@@ -157,17 +157,6 @@ impl Message for Other {
         self.x = i64::from_be_bytes(buf[8..16].try_into().unwrap());
         Ok(())
     }
-}
-
-/// Panics with the set-up hint when a required tool is missing (tests never skip silently).
-pub fn require_tool(tool: &str) {
-    let found = std::env::var_os("PATH")
-        .map(|p| std::env::split_paths(&p).any(|d| d.join(tool).is_file()))
-        .unwrap_or(false);
-    assert!(
-        found,
-        "`{tool}` not found on PATH: run scripts/setup.sh (as root) to install it"
-    );
 }
 
 /// A 6-joint `hil.joint_status` whose values all depend on `i` (so mix-ups show).
