@@ -34,6 +34,20 @@ fn spawn_controller(cfg: &Path, mode: &str, seconds: f64) -> Child {
         .expect("spawn controller")
 }
 
+/// The whole number right after `key` in the controller's stderr (its exit summary); fails
+/// the test naming `key` when there is none.
+fn number_after(err: &str, key: &str) -> u64 {
+    err.split(key)
+        .nth(1)
+        .map(|r| {
+            r.chars()
+                .take_while(char::is_ascii_digit)
+                .collect::<String>()
+        })
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no number after {key:?} in: {err}"))
+}
+
 fn stderr_of(child: &mut Child) -> String {
     let mut s = String::new();
     if let Some(mut e) = child.stderr.take() {
@@ -365,12 +379,7 @@ fn lockstep_converges(name: &str, inline_qp: bool, seconds: f64) -> Tracking {
     assert!(tail_max < 0.05, "last 0.5 s: max {tail_max} m");
     if inline_qp {
         // One plan per 30 Hz frame (89 in 3 s measured), none failed.
-        let applied: u64 = err
-            .split("plans_applied: ")
-            .nth(1)
-            .and_then(|r| r.split(',').next())
-            .and_then(|n| n.parse().ok())
-            .unwrap_or_else(|| panic!("no QP counters in: {err}"));
+        let applied: u64 = number_after(&err, "plans_applied: ");
         assert!(applied >= 80, "plans applied {applied}");
         assert!(err.contains("failed: 0, infeasible: 0"), "{err}");
         let st = rec.statuses.lock().unwrap();
@@ -519,12 +528,7 @@ fn lockstep_planar_2dof_follows_the_beacon_within_torque_limits() {
         (pe[0].hypot(pe[1]) - dist[steps - 1]).abs() < 0.02,
         "{pe:?}"
     );
-    let applied: u64 = err
-        .split("plans_applied: ")
-        .nth(1)
-        .and_then(|r| r.split(',').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no QP counters in: {err}"));
+    let applied: u64 = number_after(&err, "plans_applied: ");
     // One plan per 30 Hz frame: 89 in 3 s.
     assert!(applied >= 80, "plans applied {applied}");
     assert!(err.contains("camera_dropped: 0"), "{err}");
@@ -657,12 +661,7 @@ fn sigint_stops_cleanly_with_a_summary() {
     let status = child.wait().unwrap();
     let err = stderr_of(&mut child);
     assert!(status.success(), "{status}: {err}");
-    let cycles: u64 = err
-        .split("compute time over ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no summary in: {err}"));
+    let cycles: u64 = number_after(&err, "compute time over ");
     assert!(cycles >= 1, "{err}");
     // SCHED_FIFO / mlockall either worked or were reported as refused.
     assert!(
