@@ -193,7 +193,10 @@ fn line_with<'a>(body: &'a str, prefix: &str, key: &str, value: &str) -> &'a str
 fn boot_sdo_and_state_machine_walk() {
     let b = section("functional");
     if let Some(t) = run().boot {
-        eprintln!("guest boot (setup) took {t:.2?}");
+        eprintln!(
+            "guest boot (setup) took {t:.2?}; hypervisor steal over the run {:?}",
+            run().steal
+        );
     }
     // 0x6076 is the joint's motor torque limit: m16ib20's 4, 4, 2, 2, 1, 1 Nm.
     let rated: Vec<f64> = lines(b, "sdo_read")
