@@ -1,5 +1,8 @@
 //! One control cycle (VSDC predict + KVS + RDC) of the 6-DOF controller. Prints p50/p99 over
 //! 20000 cycles (wall and thread CPU time) before the criterion measurement.
+//!
+//! With the optimal law the cycle at a new frame only predicts the N + d target points and
+//! hands them to the QP worker; their arm IK runs there (`core::ArmHorizon`).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -29,6 +32,8 @@ fn setup(law: KvsLaw) -> (Controller, [f64; 6]) {
     let mut cfg = ControllerConfig::with_rdc(RdcConfig::robust(6, 200.0, 1.0, 20.0));
     cfg.kvs_law = law;
     cfg.threaded_qp = true;
+    // The shipped Fig 12 lead: N + 4 predicted points per frame.
+    cfg.optimal.plan_lead_steps = 4;
     (Controller::new(model, cfg).unwrap(), q)
 }
 

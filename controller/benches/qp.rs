@@ -5,6 +5,8 @@
 //! the default configuration and once for the Fig 12 setting (M-16iB motor-side numbers).
 //! `QP_SOLVES=200 QP_ONLY=1` runs only that many solves per distribution and skips criterion,
 //! for instruction counts under `valgrind --tool=callgrind`, which do not swing with the load.
+//! `QP_TOL=1e-5` sets the default configuration's solver tolerance (to weigh accuracy against
+//! iterations).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -137,7 +139,10 @@ fn distribution(
 }
 
 fn bench(c: &mut Criterion) {
-    let cfg = OptimalKvsConfig::default();
+    let mut cfg = OptimalKvsConfig::default();
+    if let Some(t) = std::env::var("QP_TOL").ok().and_then(|v| v.parse().ok()) {
+        cfg.solver_tolerance = t;
+    }
     distribution("default config", &cfg, problem);
     let fig12 = fig12_config();
     distribution("fig12 setting", &fig12, fig12_problem);

@@ -644,7 +644,31 @@ impl OptimalKvsQp {
             out.solve_time = start.elapsed().as_secs_f64();
             return;
         }
-        let lean = self.velocity_rows_redundant(pr);
+        // The lean form first. Its feasible set contains the full one's, so a lean optimum
+        // within v_max is the full problem's optimum too, and a lean infeasibility is the full
+        // one's; only a lean plan over v_max needs the full form. Rows proven unbindable
+        // (`velocity_rows_redundant`) never need it.
+        self.solve_form(pr, true, out);
+        let over_v_max = || {
+            out.qd[..self.n]
+                .iter()
+                .any(|v| (0..3).any(|a| v[a].abs() > self.cfg.v_max[a]))
+        };
+        let retry = match out.status {
+            PlanStatus::Solved => over_v_max(),
+            PlanStatus::Infeasible => false,
+            PlanStatus::Failed | PlanStatus::Unmapped => true,
+        };
+        if retry && !self.velocity_rows_redundant(pr) {
+            let lean_iterations = out.iterations;
+            self.solve_form(pr, false, out);
+            out.iterations += lean_iterations;
+        }
+        out.solve_time = start.elapsed().as_secs_f64();
+    }
+
+    /// One solve of the lean (`lean`) or full form; writes status, iterations and the plan.
+    fn solve_form(&mut self, pr: &QpProblem, lean: bool, out: &mut QpPlan) {
         self.fill_vectors(pr, lean);
         let settings = self.settings();
         let form = if lean { &mut self.lean } else { &mut self.full };
@@ -656,7 +680,6 @@ impl OptimalKvsQp {
                     && s.update_b(&form.b).is_ok();
                 if !ok {
                     out.status = PlanStatus::Failed;
-                    out.solve_time = start.elapsed().as_secs_f64();
                     return;
                 }
                 s
@@ -667,7 +690,6 @@ impl OptimalKvsQp {
                     Ok(s) => form.solver.insert(s),
                     Err(_) => {
                         out.status = PlanStatus::Failed;
-                        out.solve_time = start.elapsed().as_secs_f64();
                         return;
                     }
                 }
@@ -692,7 +714,6 @@ impl OptimalKvsQp {
             out.qdd[j] = (out.qd[j] - qd_prev) / self.cfg.dt;
             qd_prev = out.qd[j];
         }
-        out.solve_time = start.elapsed().as_secs_f64();
     }
 }
 

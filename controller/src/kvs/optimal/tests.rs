@@ -144,16 +144,21 @@ fn dropping_unbindable_velocity_rows_keeps_the_solution() {
     qp.solve(&pr, &mut lean);
     assert_eq!(lean.status, PlanStatus::Solved);
     assert!(!lean.velocity_rows);
-    // Limits just under the bound keep the rows, but no feasible plan can reach them.
+    // Limits just under the bound keep the rows, but no feasible plan can reach them: the
+    // full form (forced here; `solve` would take the lean plan, which is within them) agrees.
     let near = OptimalKvsConfig {
         v_max: [0.999 * bound; 3],
         ..far
     };
-    let mut qp = OptimalKvsQp::with_time_limit(near, false).unwrap();
+    let mut qp = OptimalKvsQp::with_time_limit(near.clone(), false).unwrap();
     let mut full = QpPlan::default();
-    qp.solve(&pr, &mut full);
+    qp.solve_form(&pr, false, &mut full);
     assert_eq!(full.status, PlanStatus::Solved);
     assert!(full.velocity_rows);
+    let mut auto = QpPlan::default();
+    qp.solve(&pr, &mut auto);
+    assert!(!auto.velocity_rows, "lean plan within v_max kept");
+    assert_eq!(auto.qd[..near.horizon], lean.qd[..near.horizon]);
     let scale = (0..far.horizon).fold(0.0f64, |m, j| m.max(full.qdd[j].amax()));
     for j in 0..far.horizon {
         // Same optimum to the solver tolerance (1e-6; qdd is a velocity difference / T, so
@@ -577,4 +582,31 @@ fn cartesian_horizons_are_mapped_where_the_qp_runs() {
             assert!(err < 1e-3, "threaded {threaded}: error {err}");
         }
     }
+}
+
+#[test]
+fn a_lean_plan_over_v_max_is_solved_again_with_the_velocity_rows() {
+    // Far target, v_max low enough to bind: the lean plan exceeds it, the full one does not.
+    let cfg = OptimalKvsConfig {
+        v_max: [3.0; 3],
+        ..OptimalKvsConfig::default()
+    };
+    let pr = problem(&cfg, Vector3::new(2.0, -1.5, 1.0), Vector3::zeros());
+    let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+    let mut lean = QpPlan::default();
+    qp.solve_form(&pr, true, &mut lean);
+    let peak = |p: &QpPlan| (0..cfg.horizon).fold(0.0f64, |m, j| m.max(p.qd[j].amax()));
+    assert!(peak(&lean) > 3.5, "lean peak {}", peak(&lean));
+    let mut plan = QpPlan::default();
+    qp.solve(&pr, &mut plan);
+    assert_eq!(plan.status, PlanStatus::Solved);
+    assert!(plan.velocity_rows);
+    assert!(peak(&plan) <= 3.0 * (1.0 + 1e-5), "peak {}", peak(&plan));
+    // Iterations of both solves are reported.
+    assert!(
+        plan.iterations > lean.iterations,
+        "{} vs {}",
+        plan.iterations,
+        lean.iterations
+    );
 }
