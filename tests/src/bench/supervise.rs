@@ -139,11 +139,13 @@ fn pidfd(child: &Child) -> Option<OwnedFd> {
     (fd >= 0).then(|| unsafe { OwnedFd::from_raw_fd(fd as RawFd) })
 }
 
-/// What woke a [`poll_fds`] call (a stop signal shows in [`stop_requested`]).
+/// What woke a [`poll_fds`] call.
 #[derive(Debug, Default, Clone, Copy)]
 struct Woke {
     /// Bit `i`: fd `i` of the call is readable (or hung up).
     ready: u64,
+    /// A stop signal arrived (the self-pipe had a byte; it is emptied).
+    signal: bool,
 }
 
 /// `poll(2)` on up to 63 fds plus the signal self-pipe, at most `timeout` (rounded up to 1 ms).
@@ -172,15 +174,16 @@ fn poll_fds(fds: &[RawFd], timeout: Duration) -> Woke {
         }
     }
     if p[n].revents != 0 {
-        // A stop signal: the flag says so; the byte only woke us.
+        woke.signal = true;
         drain_wake_pipe();
     }
     woke
 }
 
-/// Waits for `child` to exit, at most `timeout`, waking early on a stop signal (see
-/// [`catch_stop_signals`]); `Ok(None)` when it still runs. Event driven with a pidfd; where
-/// the kernel has none, looks every 10 ms.
+/// Waits for `child` to exit, at most `timeout`; a stop signal (see [`catch_stop_signals`])
+/// that arrives during the wait, or before it and not yet seen by another wait, ends it early.
+/// `Ok(None)` when the child still runs, so a caller can forward the stop and wait again.
+/// Event driven with a pidfd; where the kernel has none, looks every 10 ms.
 pub fn wait_child_or_stop(
     child: &mut Child,
     timeout: Duration,
@@ -203,14 +206,15 @@ fn wait_exit(
             return Ok(Some(st));
         }
         let left = deadline.saturating_duration_since(Instant::now());
-        if left.is_zero() || (stop_early && stop_requested()) {
+        if left.is_zero() {
             return Ok(None);
         }
-        match fd {
-            Some(fd) => {
-                poll_fds(&[fd.as_raw_fd()], left);
-            }
-            None => std::thread::sleep(left.min(Duration::from_millis(10))),
+        let woke = match fd {
+            Some(fd) => poll_fds(&[fd.as_raw_fd()], left),
+            None => poll_fds(&[], left.min(Duration::from_millis(10))),
+        };
+        if stop_early && woke.signal {
+            return Ok(None);
         }
     }
 }
@@ -735,26 +739,11 @@ pub fn write_outcome(run_dir: &Path, o: &Outcome) -> Result<PathBuf, String> {
 mod tests {
     use super::*;
 
+    /// One test, so that nothing else polls the signal self-pipe (and takes its byte) while it
+    /// raises a stop signal.
     #[test]
-    fn a_child_exit_ends_the_wait_with_its_status() {
-        let mut c = Command::new("sh").args(["-c", "exit 3"]).spawn().unwrap();
-        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
-        assert_eq!(st.map(status_code), Some(3));
-    }
-
-    #[test]
-    fn a_running_child_is_still_running_at_the_timeout() {
-        let mut c = Command::new("sleep").arg("30").spawn().unwrap();
-        let st = wait_child_or_stop(&mut c, Duration::from_millis(20)).unwrap();
-        assert!(st.is_none(), "{st:?}");
-        c.kill().unwrap();
-        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
-        // SIGKILL: 128 + 9.
-        assert_eq!(st.map(status_code), Some(137));
-    }
-
-    #[test]
-    fn poll_reports_which_fd_is_readable() {
+    fn waits_end_on_a_readable_fd_exit_timeout_or_one_stop_signal() {
+        // poll names the readable fd.
         let mut fds = [-1; 2];
         // SAFETY: pipe writes two fds into the array.
         assert_eq!(unsafe { libc::pipe(fds.as_mut_ptr()) }, 0);
@@ -769,5 +758,26 @@ mod tests {
         );
         let woke = poll_fds(&[-1, rd.as_raw_fd()], Duration::from_secs(30));
         assert_eq!(woke.ready, 0b10);
+
+        // A child's exit ends the wait with its status.
+        let mut c = Command::new("sh").args(["-c", "exit 3"]).spawn().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
+        assert_eq!(st.map(status_code), Some(3));
+        // A running child is still running at the timeout.
+        let mut c = Command::new("sleep").arg("30").spawn().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_millis(20)).unwrap();
+        assert!(st.is_none(), "{st:?}");
+        // A stop signal ends the wait at once.
+        catch_stop_signals();
+        // SAFETY: raise(3) to this process; the handler only sets a flag and writes the pipe.
+        assert_eq!(unsafe { libc::raise(libc::SIGTERM) }, 0);
+        assert!(stop_requested());
+        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
+        assert!(st.is_none(), "{st:?}");
+        // That signal was seen: the next wait lasts until the child ends, not just the flag.
+        c.kill().unwrap();
+        let st = wait_child_or_stop(&mut c, Duration::from_secs(30)).unwrap();
+        // SIGKILL: 128 + 9.
+        assert_eq!(st.map(status_code), Some(137));
     }
 }
