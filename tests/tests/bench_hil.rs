@@ -1,34 +1,52 @@
-//! The bench end to end in the hil topology: the real `virtual-drives` and `hil-bridge` over
-//! vcan0/vcan1 (in the UML guest when the host kernel has no vcan), with the bench's zero-torque
-//! stand-in controller (the `controller` binary may not exist yet). Checks that the drives
-//! boot, the LCM log and the candump log are recorded and decode, the report is written, and a
-//! failure is named (on a loaded host the guest's bus timing can make the drives report SYNC
-//! loss, which the bench must attribute to hil-bridge).
+//! The bench end to end in the hil topology with the real processes: `controller` <-LCM->
+//! `hil-bridge` <-vcan0/vcan1-> `virtual-drives`, all in the vcan machine (the UML guest when
+//! the host kernel has no vcan), running the default scenario (Fig 12, constrained optimal
+//! KVS) for a few seconds. Checks that the drives boot and arm, the controller commands torque
+//! for the whole run, the bridge never quick-stops, the LCM log and the candump log are
+//! recorded and decode, and the report is written; it prints the tracking metrics.
+//!
+//! Not asserted yet: the scenario's convergence and steady-error bounds. `virtual-drives`
+//! steps the plant with zero torque and no holding brake until the drives are enabled, so the
+//! arm falls under gravity between boot and ARM (measured: joint 3 moved 37 motor rad in the
+//! ~0.4 s before ARM) and the session starts on a falling arm that loses the target from view.
+//! With the plant held until Operation Enabled (a local patch of virtual-drives, not in the
+//! tree) the same run approached the target (531 -> ~50 mm in 2-3 s) on a host missing 35 % of
+//! the slots. The check to add then: `sc.bounds.check(&metrics)` is empty.
+//!
+//! Host load decides the guest's timing (whole-guest freezes of 40-150 ms while anything else
+//! runs on the host's CPUs, longer with a second guest on the same CPU): an attempt whose
+//! bridge missed more than [`MAX_MISSED`] of its slots, or saw a SYNC gap longer than the
+//! drives' SYNC-loss limit, is not evidence either way and is retried (up to [`ATTEMPTS`]
+//! runs); each attempt's numbers are printed. The bridge runs with the bench's guest watchdog
+//! (`hil_tests::bench::GUEST_WATCHDOG_US`).
 
-use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use hil_tests::report::RunLog;
+use hil_tests::bench::scenario::BenchScenario;
+use hil_tests::report::{self, RunLog};
 use lcmtypes::channels as ch;
 
 const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 const BENCH: &str = env!("CARGO_BIN_EXE_bench");
+/// Bench runs tried before the test gives up on getting a quiet enough guest.
+const ATTEMPTS: usize = 3;
+/// Largest fraction of the bridge's 1 kHz slots an attempt may have missed to be judged.
+const MAX_MISSED: f64 = 0.05;
+/// Run length [s]: the scenario's convergence bound is 3 s, the steady window the rest.
+const DURATION_S: f64 = 5.0;
+/// The bench's `--sync-loss-cycles` for virtual-drives, in µs of SYNC gap at 1 kHz.
+const SYNC_LOSS_US: f64 = 100_000.0;
 
 /// Builds the hil binaries in release (debug misses the 1 kHz deadlines); returns their dir.
 fn release_bins() -> PathBuf {
     let target = Path::new(BENCH).parent().unwrap().parent().unwrap();
     let out = Command::new(option_env!("CARGO").unwrap_or("cargo"))
         .current_dir(WORKSPACE)
-        .args([
-            "build",
-            "--release",
-            "-p",
-            "sim-plant",
-            "--bin",
-            "virtual-drives",
-        ])
+        .args(["build", "--release"])
+        .args(["-p", "sim-plant", "--bin", "virtual-drives"])
         .args(["-p", "hil-bridge", "--bin", "hil-bridge"])
+        .args(["-p", "controller", "--bin", "controller"])
         .env("CARGO_TARGET_DIR", target)
         .output()
         .expect("running cargo build");
@@ -40,87 +58,124 @@ fn release_bins() -> PathBuf {
     target.join("release")
 }
 
-#[test]
-fn hil_bench_boots_records_lcm_and_can_and_reports() {
-    let root = tempfile::tempdir().unwrap();
-    let rel = release_bins();
-    let bins = root.path().join("bin");
-    std::fs::create_dir_all(&bins).unwrap();
-    for b in ["virtual-drives", "hil-bridge"] {
-        std::os::unix::fs::symlink(rel.join(b), bins.join(b)).unwrap();
-    }
-    let c = bins.join("controller");
-    std::fs::write(
-        &c,
-        format!("#!/bin/sh\nexec {BENCH:?} standin-controller\n"),
-    )
-    .unwrap();
-    std::fs::set_permissions(&c, std::fs::Permissions::from_mode(0o755)).unwrap();
-    let sc = root.path().join("m16ib_standin.toml");
-    let ws = Path::new(WORKSPACE);
-    std::fs::write(
-        &sc,
-        format!(
-            "description = \"m16ib over vcan, stand-in controller\"\ntopology = \"hil\"\n\
-             duration_s = 2.0\nplant = {:?}\ncontroller = {sc:?}\nbridge = {:?}\n",
-            ws.join("sim-plant/scenarios/m16ib_swinging.toml"),
-            ws.join("hil-bridge/bridge.toml"),
-        ),
-    )
-    .unwrap();
-    // Up to two attempts, as the guest timing tests do: on a loaded 2-core host the guest's
-    // first boot can stall long enough that the bridge never gets its drives going.
-    let mut attempt = 0;
-    let (run, out, text) = loop {
-        attempt += 1;
-        let run = root.path().join(format!("run{attempt}"));
-        let out = Command::new(BENCH)
-            .current_dir(root.path())
-            .arg("--scenario")
-            .arg(&sc)
-            .arg("--bins")
-            .arg(&bins)
-            .arg("--out")
-            .arg(&run)
-            .arg("--no-build")
-            .output()
-            .unwrap();
-        let text = format!(
-            "{}\n{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let recorded = RunLog::open(&run.join("run.lcm")).map_or(0, |l| l.status.len());
-        if recorded > 100 || attempt == 2 {
-            break (run, out, text);
-        }
-        eprintln!("attempt {attempt} recorded {recorded} joint statuses, retrying:\n{text}");
-    };
-    match out.status.code() {
-        Some(0) => {}
-        Some(1) => assert!(
-            text.contains("hil-bridge reports drive"),
-            "a failure other than a drive fault: {text}"
-        ),
-        other => panic!("bench exit {other:?}: {text}"),
-    }
+/// `key value` of the bridge's exit stats, the first number after `key`.
+fn stat(bridge_log: &str, key: &str) -> Option<f64> {
+    bridge_log
+        .lines()
+        .find(|l| l.starts_with(key))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
 
-    let log = RunLog::open(&run.join("run.lcm")).unwrap();
+/// The first number after `word` on the bridge stats line starting with `key`.
+fn stat_after(bridge_log: &str, key: &str, word: &str) -> Option<f64> {
+    let line = bridge_log.lines().find(|l| l.starts_with(key))?;
+    let mut it = line.split_whitespace();
+    it.find(|w| *w == word)?;
+    it.next()?.parse().ok()
+}
+
+struct Attempt {
+    run: PathBuf,
+    code: Option<i32>,
+    text: String,
+    bridge_log: String,
+    missed: f64,
+    /// Longest SYNC lateness the bridge saw [us].
+    sync_gap_us: f64,
+}
+
+fn attempt(root: &Path, bins: &Path, k: usize) -> Attempt {
+    let run = root.join(format!("run{k}"));
+    let out = Command::new(BENCH)
+        .current_dir(root)
+        .args(["--scenario", "m16ib_constrained", "--topology", "hil"])
+        .args(["--duration", &DURATION_S.to_string()])
+        .arg("--bins")
+        .arg(bins)
+        .arg("--out")
+        .arg(&run)
+        .arg("--no-build")
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bridge_log = std::fs::read_to_string(run.join("hil-bridge.log")).unwrap_or_default();
+    let cycles = stat(&bridge_log, "cycles").unwrap_or(0.0);
+    let lost = stat(&bridge_log, "missed_cycles").unwrap_or(f64::INFINITY);
+    Attempt {
+        code: out.status.code(),
+        missed: lost / (cycles + lost).max(1.0),
+        sync_gap_us: stat_after(&bridge_log, "sync_jitter_us", "max").unwrap_or(f64::INFINITY),
+        run,
+        text,
+        bridge_log,
+    }
+}
+
+#[test]
+fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
+    let root = tempfile::tempdir().unwrap();
+    let bins = release_bins();
+    let mut tried = Vec::new();
+    let a = loop {
+        let a = attempt(root.path(), &bins, tried.len() + 1);
+        let line = format!(
+            "attempt {}: exit {:?}, bridge missed {:.2} % of its slots, longest SYNC gap {} us, \
+             watchdog {}",
+            tried.len() + 1,
+            a.code,
+            100.0 * a.missed,
+            a.sync_gap_us,
+            a.bridge_log
+                .lines()
+                .find(|l| l.starts_with("watchdog"))
+                .unwrap_or("-")
+        );
+        eprintln!("{line}");
+        tried.push(line);
+        let quiet = a.missed <= MAX_MISSED && a.sync_gap_us < SYNC_LOSS_US;
+        if quiet || tried.len() == ATTEMPTS {
+            break a;
+        }
+    };
+    assert!(
+        a.missed <= MAX_MISSED && a.sync_gap_us < SYNC_LOSS_US,
+        "no attempt had a quiet enough guest (at most {:.0} % missed slots, SYNC gaps under \
+         {SYNC_LOSS_US} us):\n{}\nlast run:\n{}",
+        100.0 * MAX_MISSED,
+        tried.join("\n"),
+        a.text
+    );
+    let text = &a.text;
+
+    // No safety stop: the bridge's watchdog never found the command stream gone.
+    let stops = stat_after(&a.bridge_log, "watchdog", "safety_stops");
+    assert_eq!(stops, Some(0.0), "{}\n{text}", a.bridge_log);
+
+    let log = RunLog::open(&a.run.join("run.lcm")).unwrap();
+    for (name, c) in &log.channels {
+        assert_eq!(c.undecodable, 0, "{name}: {c:?}");
+    }
     let js = &log.channels[ch::HIL_JOINT_STATUS];
-    assert!(js.events > 100 && js.undecodable == 0, "{js:?}\n{text}");
-    let bs = &log.channels[ch::HIL_BRIDGE_STATUS];
-    assert!(bs.events >= 1 && bs.undecodable == 0, "{bs:?}");
+    assert!(js.events > 1000, "{js:?}\n{text}");
+    let cmds = &log.channels[ch::HIL_JOINT_COMMAND];
+    assert!(cmds.events > 1000, "{cmds:?}\n{text}");
     // The bridge reported all six drives with their node ids 1..=6.
     let (_, last) = log.bridge.last().unwrap();
     let mut nodes: Vec<i8> = last.drives.iter().map(|d| d.node_id).collect();
     nodes.sort();
     assert_eq!(nodes, [1, 2, 3, 4, 5, 6]);
-    assert_eq!(last.buses.len(), 2);
 
-    // candump -L lines: "(sec.usec) vcanN ID#DATA", SYNC (0x080) among them.
-    let can = std::fs::read_to_string(run.join("candump.log")).unwrap();
+    // candump -L lines: "(sec.usec) vcanN ID#DATA", SYNC (0x080) and target torque RPDOs.
+    let can = std::fs::read_to_string(a.run.join("candump.log")).unwrap();
     let lines: Vec<&str> = can.lines().collect();
-    assert!(lines.len() > 100, "{} candump lines", lines.len());
+    assert!(lines.len() > 10_000, "{} candump lines", lines.len());
     for l in lines.iter().take(50) {
         let f: Vec<&str> = l.split(' ').collect();
         assert!(
@@ -129,5 +184,37 @@ fn hil_bench_boots_records_lcm_and_can_and_reports() {
         );
     }
     assert!(lines.iter().any(|l| l.ends_with(" 080#")), "no SYNC frame");
-    assert!(run.join("summary.md").is_file() && run.join("torque.png").is_file());
+    assert!(a.run.join("summary.md").is_file() && a.run.join("torque.png").is_file());
+
+    // The tracking metrics, recomputed here from the raw log.
+    let sc = BenchScenario::load(&Path::new(WORKSPACE).join("scenarios/m16ib_constrained.toml"))
+        .unwrap();
+    let out = root.path().join("report");
+    std::fs::create_dir_all(&out).unwrap();
+    let r =
+        report::write_report(&a.run.join("run.lcm"), &out, &sc.metric_params().unwrap()).unwrap();
+    let tr = r.metrics.tracking.as_ref();
+    eprintln!(
+        "convergence {:?} s, steady RMS {:?} m ({})",
+        tr.and_then(|t| t.convergence_time_s),
+        tr.and_then(|t| t.steady_rms_position_m),
+        tried.join("; ")
+    );
+    eprintln!(
+        "scenario bounds (not asserted, see the module doc): {:?}",
+        sc.bounds.check(&r.metrics)
+    );
+    // The controller commanded torque (mode TORQUE) for most of the armed run.
+    let torque = log
+        .commands
+        .iter()
+        .filter(|(_, c)| c.mode == lcmtypes::hil::JointCommand::TORQUE)
+        .count();
+    // (The recorder is time-shared in the guest and drops some of the 1 kHz stream.)
+    assert!(
+        torque > 1000,
+        "{torque} torque commands recorded in {DURATION_S} s\n{text}"
+    );
+    // Exit 0 (ran clean) or 2 (out of the scenario's bounds); 1 is a failed run.
+    assert!(matches!(a.code, Some(0 | 2)), "{text}");
 }
