@@ -113,13 +113,37 @@ struct Figures {
 
 /// Runs `cfg` on `scenario` for `seconds` of simulated time, lockstep.
 fn run(scenario: &Scenario, cfg: ControllerConfig, seconds: f64) -> Figures {
-    run_armed_at(scenario, cfg, seconds, 0)
+    run_armed_at(scenario, cfg, seconds, 0, Stalls::NONE)
+}
+
+/// Real-time stalls of the controller process, drawn from a fixed-seed generator: after a
+/// cycle, with probability `rate` the controller misses the next 2 ..= `max_len` cycles. The
+/// plant meanwhile steps on with the last command (zero torque past its 5 ms command timeout),
+/// then the controller catches up as the binary's absolute-deadline loop does: the missed
+/// cycles back to back on the newest joint status, only the last command reaching the plant.
+#[derive(Debug, Clone, Copy)]
+struct Stalls {
+    rate: f64,
+    max_len: u64,
+}
+
+impl Stalls {
+    const NONE: Stalls = Stalls {
+        rate: 0.0,
+        max_len: 2,
+    };
 }
 
 /// Same, with the plant running `arm_ms` before it is armed and the controller starts (the
 /// target swings from plant time 0, brakes hold the arm): a different phase of the swing at the
 /// start. The real-time bench arms ~0.3 s after the plant starts.
-fn run_armed_at(scenario: &Scenario, cfg: ControllerConfig, seconds: f64, arm_ms: i64) -> Figures {
+fn run_armed_at(
+    scenario: &Scenario,
+    cfg: ControllerConfig,
+    seconds: f64,
+    arm_ms: i64,
+    stalls: Stalls,
+) -> Figures {
     let model = nominal_model();
     let arm = AnthropomorphicArm::new(&model, "tool0").expect("wrist arm");
     let tool = model.frame_id("tool0").expect("tool0");
@@ -154,6 +178,8 @@ fn run_armed_at(scenario: &Scenario, cfg: ControllerConfig, seconds: f64, arm_ms
     let (mut qp_iterations, mut qp_times) = (Vec::new(), Vec::new());
     let mut applied_before = 0;
     let gear: Vec<f64> = (0..3).map(|j| model.gear_ratio(j)).collect();
+    let mut rng: u64 = 0x9E37_79B9_7F4A_7C15;
+    let (mut stall_left, mut missed, mut held) = (0u64, 0i64, None);
     for k in 0..steps {
         let now = sim.now_us();
         let d = sim.plant().outputs();
@@ -166,7 +192,37 @@ fn run_armed_at(scenario: &Scenario, cfg: ControllerConfig, seconds: f64, arm_ms
             orientation: Some(m.orientation * r_grasp),
             position_sigma: m.position_sigma,
         });
-        ctl.step(now, &ControllerInputs { q, qd, measurement }, &mut out);
+        let stepped = stall_left == 0;
+        if stepped {
+            for i in 0..missed {
+                let m = if i == 0 { held.take() } else { None };
+                ctl.step(
+                    now - (missed - i) * 1000,
+                    &ControllerInputs {
+                        q,
+                        qd,
+                        measurement: m,
+                    },
+                    &mut out,
+                );
+            }
+            missed = 0;
+            let measurement = measurement.or(held.take());
+            ctl.step(now, &ControllerInputs { q, qd, measurement }, &mut out);
+            // Knuth's MMIX LCG: a stall begins with probability `rate`.
+            rng = rng
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            if ((rng >> 11) as f64) / ((1u64 << 53) as f64) < stalls.rate {
+                stall_left = 2 + (rng >> 7) % (stalls.max_len - 1);
+            }
+        } else {
+            stall_left -= 1;
+            missed += 1;
+            if measurement.is_some() {
+                held = measurement;
+            }
+        }
         assert!(!out.fault, "controller fault at step {k}");
         // Per-joint excess of the commanded (pre-clamp) torque over the limit [%].
         let ex = |j: usize| (out.rdc.tau_unclamped[j].abs() / limits[j] - 1.0) * 100.0;
@@ -217,12 +273,14 @@ fn run_armed_at(scenario: &Scenario, cfg: ControllerConfig, seconds: f64, arm_ms
             }
             ref_worst[j] = ref_worst[j].max(er);
         }
-        sim.handle_command(&CommandIn {
-            seq: k,
-            session_id: sim.session_id(),
-            torque_mode: true,
-            tau_motor: &out.rdc.tau[..6],
-        });
+        if stepped {
+            sim.handle_command(&CommandIn {
+                seq: k,
+                session_id: sim.session_id(),
+                torque_mode: true,
+                tau_motor: &out.rdc.tau[..6],
+            });
+        }
         sim.step();
         // Truth after the step: true link angles (flexible joints) against the true target.
         let truth = *sim.truth();
@@ -457,7 +515,13 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
     let a = run(&swinging_scenario(), aggressive(), RUN_S);
     report("fig12 jacobian", &a);
     for arm_ms in FIG12_ARM_MS {
-        let f = run_armed_at(&swinging_scenario(), fig12_optimal(), RUN_S, arm_ms);
+        let f = run_armed_at(
+            &swinging_scenario(),
+            fig12_optimal(),
+            RUN_S,
+            arm_ms,
+            Stalls::NONE,
+        );
         report(&format!("fig12 optimal, armed at {arm_ms} ms"), &f);
         let (applied, failed, fallback_steps) = f.qp.expect("optimal law counters");
         // One plan per 30 Hz frame: 8 s gives 240 frames, less the first before the target
@@ -512,6 +576,42 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
             "{arm_ms} ms: |q_d - q| {} vs {} rad",
             f.ref_err_max,
             a.ref_err_max
+        );
+    }
+}
+
+/// Fig 12 as shipped, with the controller stalling as it does on this loaded 2-core machine
+/// in real time (`Stalls`: 1 % of cycles start a 2-13 ms stall, ~7 % of the time; the
+/// longer ones outlast the plant's 5 ms command timeout and drop the arm to zero torque).
+/// The law must still converge and track within the scenario bounds. Measured: 1.59-1.72 s,
+/// 19-21 mm RMS, over the limit on 10.8-12.1 % of steps, worst 57-107 % (the zero-torque
+/// gaps leave errors the feedback must close). The session-2 setting (25 % reserve, K_rdc
+/// 300) is not run here: without stalls it already lost the target at 5 of 8 phases.
+#[test]
+fn fig12_converges_through_real_time_stalls() {
+    let st = Stalls {
+        rate: 0.01,
+        max_len: 13,
+    };
+    for arm_ms in [0, 300, 1300] {
+        let f = run_armed_at(&swinging_scenario(), fig12_optimal(), RUN_S, arm_ms, st);
+        report(&format!("fig12 stalls, armed at {arm_ms} ms"), &f);
+        let t = f
+            .convergence_s
+            .unwrap_or_else(|| panic!("{arm_ms} ms: never within 50 mm of the target"));
+        assert!(t < 3.0, "{arm_ms} ms: convergence {t} s");
+        assert!(f.rms_pos_m < 0.025, "{arm_ms} ms: RMS {} m", f.rms_pos_m);
+        let (applied, failed, fallback_steps) = f.qp.expect("optimal law counters");
+        assert!(applied >= 200 && failed == 0, "{arm_ms} ms: {:?}", f.qp);
+        assert!(
+            fallback_steps < 200,
+            "{arm_ms} ms: fallback {fallback_steps}"
+        );
+        assert!(f.sat_share < 0.15, "{arm_ms} ms: over on {}", f.sat_share);
+        assert!(
+            f.worst_excess_pct < 150.0,
+            "{arm_ms} ms: worst {} %",
+            f.worst_excess_pct
         );
     }
 }
@@ -587,8 +687,13 @@ fn lockstep_runs_are_bit_for_bit_repeatable() {
     b.qp_times.clear();
     assert_eq!(a, b);
     // And with the shipped Fig 12 setting, whose plans are held for their 4-step lead.
-    let mut a = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300);
-    let mut b = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300);
+    // And with the shipped Fig 12 setting under stalls: the same stalls, the same run.
+    let st = Stalls {
+        rate: 0.01,
+        max_len: 13,
+    };
+    let mut a = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300, st);
+    let mut b = run_armed_at(&swinging_scenario(), fig12_optimal(), 2.0, 300, st);
     assert!(
         a.qp.is_some_and(|(applied, _, _)| applied > 50),
         "{:?}",
