@@ -325,8 +325,9 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
 /// The default scenario (Fig 12, constrained optimal KVS) for 4 s with the real controller
 /// and plant: the summary's convergence time and steady RMS equal the ones computed
 /// independently from the log, and meet the Fig 12 scenario test's bounds (converged within
-/// 3 s, RMS under 25 mm; measured in lockstep there: 1.0 s, 7.8 mm). The torque excess comes
-/// from the RDC demand before the clamp, so the summary shows what the clamped command hides.
+/// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 1.42-1.69 s,
+/// 12-18 mm; 8 s real-time benches: 1.50-1.78 s, 16-18 mm). The torque excess comes from the
+/// RDC demand before the clamp, so the summary shows what the clamped command hides.
 #[test]
 fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() {
     let _serial = serial();
@@ -355,8 +356,8 @@ fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() 
     assert!((conv - tc).abs() < 1e-9, "summary {conv} s vs log {tc} s");
     let srms = t.steady_rms_position_m.unwrap();
     assert!((srms - rms).abs() < 1e-9, "summary {srms} m vs log {rms} m");
-    // 4 s at 1 kHz less the convergence time: nearly all references are in the window.
-    assert!(n > 2000, "{n} samples in the steady window");
+    // 4 s at 1 kHz less the convergence time (under 3 s): at least a second of references.
+    assert!(n > 1000, "{n} samples in the steady window");
     assert!(conv < 3.0, "convergence {conv} s");
     assert!(rms < 0.025, "steady RMS {rms} m");
     // The real initial error (the target starts ~0.56 m from the wrist point), not the zero
@@ -369,7 +370,7 @@ fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() 
     );
     assert_eq!(tq.over_fraction_per_joint.len(), 6);
     // What the clamped command hides: the demand goes over a limit (the scenario test
-    // measured 39 % of the steps) while the measured torque stays within them.
+    // measured 8-9 % of the steps, worst 37-48 %) while the measured torque stays within them.
     assert!(
         tq.commands_over_limit > 0 && tq.worst_excess_percent > 0.0,
         "{tq:?}"
