@@ -3,15 +3,15 @@
 //! the host kernel has no vcan), running the default scenario (Fig 12, constrained optimal
 //! KVS) for a few seconds. Checks that the drives boot and arm, the controller commands torque
 //! for the whole run, the bridge never quick-stops, the LCM log and the candump log are
-//! recorded and decode, and the report is written; it prints the tracking metrics.
+//! recorded and decode, the report is written, and the loop converges.
 //!
-//! Not asserted yet: the scenario's convergence and steady-error bounds. `virtual-drives`
-//! steps the plant with zero torque and no holding brake until the drives are enabled, so the
-//! arm falls under gravity between boot and ARM (measured: joint 3 moved 37 motor rad in the
-//! ~0.4 s before ARM) and the session starts on a falling arm that loses the target from view.
-//! With the plant held until Operation Enabled (a local patch of virtual-drives, not in the
-//! tree) the same run approached the target (531 -> ~50 mm in 2-3 s) on a host missing 35 % of
-//! the slots. The check to add then: `sc.bounds.check(&metrics)` is empty.
+//! The scenario's convergence and steady-error bounds (those of the sim topology and the
+//! lockstep Fig 12 test) are asserted on metrics recomputed from the raw log; measured here on
+//! a quiet guest: 2.09 s / 14.3 mm (5 s run) and 2.10 s / 15.7 mm (10 s bench). A known risk:
+//! `virtual-drives` steps the plant with zero torque and no holding brake until the drives are
+//! enabled, so the arm falls under gravity between boot and ARM (joint 3: 37 motor rad in the
+//! 0.25 s before ARM of a run that missed 19.5 % of its slots); when boot is slow the session
+//! starts on a falling arm that loses the target from view.
 //!
 //! Host load decides the guest's timing (whole-guest freezes of 40-150 ms while anything else
 //! runs on the host's CPUs, longer with a second guest on the same CPU): an attempt whose
@@ -200,9 +200,23 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
         tr.and_then(|t| t.steady_rms_position_m),
         tried.join("; ")
     );
-    eprintln!(
-        "scenario bounds (not asserted, see the module doc): {:?}",
-        sc.bounds.check(&r.metrics)
+    let violations = sc.bounds.check(&r.metrics);
+    assert!(violations.is_empty(), "{violations:?}\n{text}");
+    // The KVS reports a zero error while it holds (no reachable target): the bounds must not
+    // pass on a law that stopped tracking.
+    let late: Vec<_> = log
+        .reference
+        .iter()
+        .filter(|(t, _)| *t > log.t_end - 2.0)
+        .collect();
+    let holding = late
+        .iter()
+        .filter(|(_, k)| k.pose_error[..3].iter().all(|e| *e == 0.0))
+        .count();
+    assert!(
+        !late.is_empty() && holding * 20 < late.len(),
+        "the KVS held (zero error) in {holding} of the last {} references",
+        late.len()
     );
     // The controller commanded torque (mode TORQUE) for most of the armed run.
     let torque = log
@@ -215,6 +229,5 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
         torque > 1000,
         "{torque} torque commands recorded in {DURATION_S} s\n{text}"
     );
-    // Exit 0 (ran clean) or 2 (out of the scenario's bounds); 1 is a failed run.
-    assert!(matches!(a.code, Some(0 | 2)), "{text}");
+    assert_eq!(a.code, Some(0), "{text}");
 }
