@@ -326,7 +326,7 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
 /// and plant: the summary's convergence time and steady RMS equal the ones computed
 /// independently from the log, and meet the Fig 12 scenario test's bounds (converged within
 /// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 1.42-1.69 s,
-/// 12-18 mm; 8 s real-time benches: 1.50-1.78 s, 16-18 mm). The torque excess comes from the
+/// 12-18 mm; 8 s real-time benches: 1.43-1.78 s, 14-18 mm). The torque excess comes from the
 /// RDC demand before the clamp, so the summary shows what the clamped command hides.
 #[test]
 fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() {
