@@ -319,13 +319,7 @@ impl Simulation {
         } else {
             self.plant.step(&self.tau_apply, dt)
         };
-        self.now_us += STEP_US;
-        self.status_seq += 1;
-        if let TargetSim::Swinging(t) = &mut self.target {
-            t.step(STEP_US as f64 * 1e-6);
-        }
-        self.refresh_truth();
-        self.capture();
+        self.advance_world();
     }
 
     /// Advances one 1 ms step with torques decided elsewhere (the `virtual-drives` power
@@ -333,6 +327,22 @@ impl Simulation {
     /// truth and camera advance exactly as there. Fails only if `tau_motor` has the wrong length.
     pub fn step_with_torque(&mut self, tau_motor: &[f64]) -> Result<(), ConfigError> {
         self.plant.step(tau_motor, STEP_US as f64 * 1e-6)?;
+        self.advance_world();
+        Ok(())
+    }
+
+    /// Advances one 1 ms step with every holding brake engaged: what a drive's brake output
+    /// does while its power stage is off (before enabling, after a stop or a fault), so the arm
+    /// stands instead of falling under gravity. Target, truth and camera advance as in
+    /// [`step_with_torque`](Self::step_with_torque).
+    pub fn step_braked(&mut self) {
+        // dt is the constant step, finite and > 0: hold cannot fail.
+        let _ = self.plant.hold(STEP_US as f64 * 1e-6);
+        self.advance_world();
+    }
+
+    /// The clock, target, truth and camera part of a step driven from outside.
+    fn advance_world(&mut self) {
         self.now_us += STEP_US;
         self.status_seq += 1;
         if let TargetSim::Swinging(t) = &mut self.target {
@@ -340,7 +350,6 @@ impl Simulation {
         }
         self.refresh_truth();
         self.capture();
-        Ok(())
     }
 
     fn refresh_truth(&mut self) {

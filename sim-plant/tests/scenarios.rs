@@ -182,3 +182,42 @@ fn m16ib_brakes_hold_the_arm_until_armed() {
         "unbraked arm with zero torque moved only {fell} motor rad"
     );
 }
+
+/// The `virtual-drives` stepping: `step_braked` (no power stage on) holds the arm where
+/// `step_with_torque` with zero torque lets it fall, while the target and the clock go on.
+#[test]
+fn m16ib_step_braked_holds_where_zero_torque_falls() {
+    let max_move = |a: &[f64], b: &[f64]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    };
+    let mut sim = shipped("m16ib_swinging.toml");
+    let q0 = sim.plant().outputs().q_motor.clone();
+    let truth0 = sim.truth().pose.translation.vector;
+    let t0 = sim.now_us();
+    for _ in 0..300 {
+        sim.step_braked();
+    }
+    let held = max_move(&q0, &sim.plant().outputs().q_motor);
+    assert!(held < 1e-9, "moved {held} motor rad with the brakes on");
+    assert_eq!(
+        sim.now_us() - t0,
+        300_000,
+        "the clock advances 1 ms per step"
+    );
+    assert!(
+        (sim.truth().pose.translation.vector - truth0).norm() > 1e-3,
+        "the target swings on while the arm is braked"
+    );
+    let zero = vec![0.0; q0.len()];
+    for _ in 0..300 {
+        sim.step_with_torque(&zero).unwrap();
+    }
+    let fell = max_move(&q0, &sim.plant().outputs().q_motor);
+    assert!(
+        fell > 0.1,
+        "zero torque without brakes moved only {fell} motor rad"
+    );
+}

@@ -457,10 +457,16 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
             // the grid restarts rather than rush to catch up.
             let mut k = 0;
             while now >= next_step && steps_done < steps && k < MAX_CATCH_UP {
-                for (t, j) in tau.iter_mut().zip(&joints) {
-                    *t = j.drive.applied_torque_nm();
+                // The brakes hold the arm while no power stage is on (boot, before ARM, after
+                // a stop); once one is, the unpowered drives apply zero torque.
+                if joints.iter().any(|j| j.drive.state().is_powered()) {
+                    for (t, j) in tau.iter_mut().zip(&joints) {
+                        *t = j.drive.applied_torque_nm();
+                    }
+                    sim.step_with_torque(&tau)?;
+                } else {
+                    sim.step_braked();
                 }
-                sim.step_with_torque(&tau)?;
                 for j in &mut joints {
                     feed(j, sim.plant());
                 }
