@@ -496,75 +496,57 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
         .map_err(|e| format!("queue capacity: {e}"))?;
 
     let lock = || rec.lock().unwrap_or_else(PoisonError::into_inner);
-    let check_children = |procs: &mut Vec<Running>, outcome: &mut Outcome| -> Result<(), String> {
-        for p in procs.iter_mut() {
-            if let Ok(Some(s)) = p.child.try_wait() {
-                outcome.failed_process = Some(p.spec.name.clone());
-                return Err(format!(
-                    "{} exited early with status {} (see {}.log in the run directory)",
-                    p.spec.name,
-                    status_code(s),
-                    p.spec.name
-                ));
-            }
-        }
-        Ok(())
-    };
-
     let mut stop = StopCheck::new(&plan.run_dir);
     for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
         procs.push(spawn(spec, &plan.run_dir)?);
     }
     let startup = Duration::from_secs_f64(plan.startup_timeout_s);
     let t_start = Instant::now();
-    // Each phase below: check, then sleep until the next event (LCM traffic, a child's exit, a
-    // stop signal, or the next look at the stop file).
-    let mut maybe_exited = true;
-    while lock().joint_status == 0 {
-        if maybe_exited {
-            check_children(procs, outcome)?;
-        }
-        if stop.stop(t_start.elapsed().as_secs_f64()) {
-            outcome.interrupted = true;
-            return Ok(());
-        }
-        if t_start.elapsed() > startup {
-            return Err(format!(
-                "no HIL_JOINT_STATUS within {:.0} s of starting {}",
-                plan.startup_timeout_s,
+    let startup_s = plan.startup_timeout_s;
+    let deadline = t_start + startup;
+    let status_flows = Phase {
+        done: &|r| r.joint_status > 0,
+        timed_out: &|_, procs| {
+            let e = format!(
+                "no HIL_JOINT_STATUS within {startup_s:.0} s of starting {}",
                 names(procs)
-            ));
-        }
-        maybe_exited = wait_events(&mut lcm, procs)?;
+            );
+            (None, e)
+        },
+        deadline,
+    };
+    if !wait_phase(
+        &mut lcm,
+        &rec,
+        procs,
+        outcome,
+        &mut stop,
+        t_start,
+        status_flows,
+    )? {
+        return Ok(());
     }
     let first_late = procs.len();
     for spec in plan.procs.iter().filter(|p| p.after_joint_status) {
         procs.push(spawn(spec, &plan.run_dir)?);
     }
-    maybe_exited = true;
-    while plan.arm_when == ArmWhen::DrivesReady && !drives_ready(&lock().drives) {
-        if maybe_exited {
-            check_children(procs, outcome)?;
-        }
-        if stop.stop(t_start.elapsed().as_secs_f64()) {
-            outcome.interrupted = true;
-            return Ok(());
-        }
-        if t_start.elapsed() > startup {
-            outcome.failed_process = Some("hil-bridge".into());
-            return Err(format!(
-                "hil-bridge reports drives not ready to arm within {:.0} s (CiA 402 states in \
-                 the last HIL_BRIDGE_STATUS: {:?}; see hil-bridge.log)",
-                plan.startup_timeout_s,
-                lock()
-                    .drives
-                    .iter()
-                    .map(|d| d.cia402_state)
-                    .collect::<Vec<_>>()
-            ));
-        }
-        maybe_exited = wait_events(&mut lcm, procs)?;
+    let drives_wait = plan.arm_when == ArmWhen::DrivesReady;
+    let ready = Phase {
+        done: &|r| !drives_wait || drives_ready(&r.drives),
+        timed_out: &|r, _| {
+            let states: Vec<i8> = r.drives.iter().map(|d| d.cia402_state).collect();
+            let e = format!(
+                "hil-bridge reports drives not ready to arm within {startup_s:.0} s (CiA 402 \
+                 states in the last HIL_BRIDGE_STATUS: {states:?}; see hil-bridge.log)"
+            );
+            (Some("hil-bridge".into()), e)
+        },
+        deadline,
+    };
+    if !wait_phase(&mut lcm, &rec, procs, outcome, &mut stop, t_start, ready)? {
+        return Ok(());
     }
+    let mut maybe_exited = true;
     // Arm once the controller takes input: its first HIL_JOINT_COMMAND is out, so the plant or
     // the bridge does not sit armed without commands. A process that never commands (a
     // recording stand-in) delays arming by `ARM_AFTER_QUIET`. A stop request here is seen
@@ -705,6 +687,65 @@ fn wait_events(lcm: &mut lcm::Lcm, procs: &[Running]) -> Result<bool, String> {
         }
     }
     Ok(blind || woke.ready & !1 != 0)
+}
+
+/// An error naming the first process that has exited (a run's processes never should).
+fn check_children(procs: &mut [Running], outcome: &mut Outcome) -> Result<(), String> {
+    for p in procs.iter_mut() {
+        if let Ok(Some(s)) = p.child.try_wait() {
+            outcome.failed_process = Some(p.spec.name.clone());
+            return Err(format!(
+                "{} exited early with status {} (see {}.log in the run directory)",
+                p.spec.name,
+                status_code(s),
+                p.spec.name
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Why a start-up phase failed: the process to blame (if known) and the error.
+type PhaseFailure = (Option<String>, String);
+
+/// What a start-up phase waits for, and what it says when that does not come in time.
+struct Phase<'a> {
+    /// The phase is over.
+    done: &'a dyn Fn(&Recorder) -> bool,
+    /// Past `deadline` and not done: the failed process (if known) and the error.
+    timed_out: &'a dyn Fn(&Recorder, &[Running]) -> PhaseFailure,
+    deadline: Instant,
+}
+
+/// Runs a start-up phase: until `phase.done`, sleeping on events between checks; `Ok(false)`
+/// when a stop request came first, an error when a process exits or the deadline passes.
+fn wait_phase(
+    lcm: &mut lcm::Lcm,
+    rec: &Mutex<Recorder>,
+    procs: &mut [Running],
+    outcome: &mut Outcome,
+    stop: &mut StopCheck,
+    t_start: Instant,
+    phase: Phase,
+) -> Result<bool, String> {
+    let lock = || rec.lock().unwrap_or_else(PoisonError::into_inner);
+    let mut maybe_exited = true;
+    while !(phase.done)(&lock()) {
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
+        if stop.stop(t_start.elapsed().as_secs_f64()) {
+            outcome.interrupted = true;
+            return Ok(false);
+        }
+        if Instant::now() > phase.deadline {
+            let (failed, e) = (phase.timed_out)(&lock(), procs);
+            outcome.failed_process = failed;
+            return Err(e);
+        }
+        maybe_exited = wait_events(lcm, procs)?;
+    }
+    Ok(true)
 }
 
 fn names(procs: &[Running]) -> String {
