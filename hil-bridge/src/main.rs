@@ -70,6 +70,12 @@ struct Args {
     /// Only validate the configuration and print the worst-case bus loads.
     #[arg(long)]
     check: bool,
+    /// While a session runs, send each SYNC as soon as the controller's command for it
+    /// arrives (within `SYNC_WINDOW_US` of the period's deadline; the deadline grid follows the
+    /// controller), instead of on the bridge's own grid where a command waits up to a period
+    /// for the next SYNC. Without a command in the window the SYNC goes out at its end.
+    #[arg(long)]
+    sync_on_command: bool,
     /// Record every CAN frame sent and received to FILE in `candump -L` format (overrides
     /// the config's `candump` key).
     #[arg(long, value_name = "FILE")]
@@ -170,6 +176,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         duration_us: args.duration_s.map(|s| (s * 1e6) as u64),
         auto_arm: args.auto_arm,
         shutdown_cycles: args.shutdown_cycles,
+        sync_on_command: args.sync_on_command,
     };
     let cycle = std::thread::Builder::new()
         .name("cycle".into())
@@ -348,7 +355,11 @@ struct CycleOpts {
     duration_us: Option<u64>,
     auto_arm: bool,
     shutdown_cycles: u32,
+    sync_on_command: bool,
 }
+
+/// `--sync-on-command`: how far before and after the deadline a command triggers the SYNC [ns].
+const SYNC_WINDOW_NS: u64 = 300_000;
 
 /// Microsecond histogram up to 20 ms, preallocated.
 struct Hist {
@@ -411,6 +422,12 @@ struct Stats {
     /// The core's zero-torque cycles of a stale command stream, and its safety stops.
     watchdog_cycles: u64,
     safety_stops: u64,
+    /// Command to feedback [us]: from reading a joint command off the socket to publishing
+    /// the first fresh joint status whose SYNC carried it (one sample per command that a
+    /// SYNC carried).
+    cmd_rtt: Hist,
+    /// SYNCs sent on a command's arrival (`--sync-on-command`).
+    synced_on_command: u64,
 }
 
 impl std::fmt::Display for Stats {
@@ -474,7 +491,16 @@ impl std::fmt::Display for Stats {
         )?;
         writeln!(
             f,
-            "watchdog          zero_torque_cycles {} safety_stops {}",
+            "command_to_feedback_us p50 {} p99 {} max {} (n {}; SYNCs on command {})",
+            self.cmd_rtt.pct(0.5),
+            self.cmd_rtt.pct(0.99),
+            self.cmd_rtt.max,
+            self.cmd_rtt.n,
+            self.synced_on_command
+        )?;
+        writeln!(
+            f,
+            "safety_counts     watchdog_zero_torque_cycles {} safety_stops {}",
             self.watchdog_cycles, self.safety_stops
         )?;
         if let Some((lines, lost, bytes)) = self.candump {
@@ -497,6 +523,10 @@ struct Cycle {
     cmd: hil::JointCommand,
     op: hil::OperatorCommand,
     overruns: u64,
+    /// Seq and receive time of the newest accepted command.
+    last_cmd: Option<(i64, Instant)>,
+    /// The command the last SYNC carried, until its feedback is published.
+    in_flight: Option<(i64, Instant)>,
 }
 
 impl Cycle {
@@ -608,6 +638,12 @@ impl Cycle {
             if fresh {
                 self.stats.fresh += 1;
                 self.stats.rtt.add(s.at.micros_since(s.sync_at));
+                if let Some((seq, at)) = self.in_flight
+                    && s.command_seq == seq
+                {
+                    self.stats.cmd_rtt.add(now.micros_since(at));
+                    self.in_flight = None;
+                }
             }
             done = s.sync_at == sync_at;
             edge::joint_status(s, &mut self.js);
@@ -656,8 +692,22 @@ impl Cycle {
 
     /// Hands every LCM datagram that came in to the core (commands and operator requests, in
     /// arrival order); `accept` false drops them (shutting down).
-    fn receive_lcm(&mut self, bridge: &mut Bridge, io: &mut CycleIo, now: Instant, accept: bool) {
-        let Cycle { stats, cmd, op, .. } = self;
+    /// Returns the number of joint commands the core accepted.
+    fn receive_lcm(
+        &mut self,
+        bridge: &mut Bridge,
+        io: &mut CycleIo,
+        now: Instant,
+        accept: bool,
+    ) -> u32 {
+        let Cycle {
+            stats,
+            cmd,
+            op,
+            last_cmd,
+            ..
+        } = self;
+        let mut accepted = 0;
         let log = &io.log;
         let r = io.rx.recv_all(|channel, payload| {
             if !accept {
@@ -667,7 +717,10 @@ impl Cycle {
                 stats.lcm_commands += 1;
                 match cmd.decode_into(payload) {
                     Ok(()) => {
-                        let _ = bridge.handle_command(now, &edge::command(cmd));
+                        if bridge.handle_command(now, &edge::command(cmd)).is_ok() {
+                            accepted += 1;
+                            *last_cmd = Some((cmd.seq, now));
+                        }
                     }
                     Err(error) => {
                         stats.lcm_bad += 1;
@@ -703,6 +756,7 @@ impl Cycle {
             self.stats.lcm_bad += 1;
         }
         self.stats.lcm_rx = io.rx.counters();
+        accepted
     }
 }
 
@@ -729,6 +783,7 @@ fn cycle_thread(
     let mut all_fds = can_fds.clone();
     all_fds.push(io.rx.as_raw_fd());
     let mut all_poll = Poller::from_fds(&all_fds);
+    let mut udp_poll = Poller::from_fds(&[io.rx.as_raw_fd()]);
     let can_mask = (1u64 << nb) - 1;
     let udp_bit = 1u64 << nb;
     let n = bridge.num_joints();
@@ -752,6 +807,8 @@ fn cycle_thread(
             candump: None,
             watchdog_cycles: 0,
             safety_stops: 0,
+            cmd_rtt: Hist::new(),
+            synced_on_command: 0,
         },
         tx: (0..nb)
             .map(|_| Vec::with_capacity(can_linux::BATCH))
@@ -776,6 +833,8 @@ fn cycle_thread(
             ..Default::default()
         },
         overruns: 0,
+        last_cmd: None,
+        in_flight: None,
     };
     let t0 = clock::now_ns();
     let start = Instant::from_micros(t0 / 1000);
@@ -807,10 +866,41 @@ fn cycle_thread(
             c.flush(&mut bridge, &mut buses, &mut io, now);
             status_done = c.publish(&mut bridge, &mut io, now, sync_at);
         }
-        clock::sleep_until_ns(deadline);
-        t = clock::now_ns();
+        // A command already taken in this period (`--sync-on-command`): SYNC at once.
+        let mut on_command = false;
+        if opts.sync_on_command && bridge.session_id() != 0 && stopping.is_none() {
+            // Wait for this period's command from `SYNC_WINDOW_NS` before the deadline to as
+            // long after it; each datagram costs a ppoll, a clock read and a recvmmsg.
+            clock::sleep_until_ns(deadline.saturating_sub(SYNC_WINDOW_NS));
+            let end = deadline + SYNC_WINDOW_NS;
+            t = clock::now_ns();
+            while t < end {
+                let ready = udp_poll.wait((end - t) / 1000).unwrap_or(0);
+                t = clock::now_ns();
+                if ready == 0 {
+                    break;
+                }
+                let now = Instant::from_micros(t / 1000);
+                if c.receive_lcm(&mut bridge, &mut io, now, true) > 0 {
+                    on_command = true;
+                    break;
+                }
+            }
+        } else {
+            clock::sleep_until_ns(deadline);
+            t = clock::now_ns();
+        }
         let now = Instant::from_micros(t / 1000);
-        let late = t.saturating_sub(deadline);
+        // SYNC jitter: lateness against the deadline; a SYNC on command is off its deadline
+        // by as much before or after, and the grid then follows the controller from it.
+        let late = if on_command {
+            c.stats.synced_on_command += 1;
+            let off = t.abs_diff(deadline);
+            deadline = t;
+            off
+        } else {
+            t.saturating_sub(deadline)
+        };
         c.stats.jitter.add(late / 1000);
         if late >= period_ns {
             // Skip the lost slots instead of bursting SYNCs to catch up.
@@ -858,6 +948,10 @@ fn cycle_thread(
         }
         bridge.cycle(now);
         sync_at = now;
+        // The newest accepted command rides on this SYNC (once: a command is measured once).
+        if let Some(cmd) = c.last_cmd.take() {
+            c.in_flight = Some(cmd);
+        }
         c.stats.cycles += 1;
         c.flush(&mut bridge, &mut buses, &mut io, now);
         // A status the cycle closed with missing TPDOs (fresh = false) goes out now.

@@ -9,9 +9,10 @@
 //! lockstep Fig 12 test) are asserted on metrics recomputed from the raw log; measured here on
 //! a quiet guest: 2.09 s / 14.3 mm (5 s run) and 2.10 s / 15.7 mm (10 s bench). A known risk:
 //! `virtual-drives` steps the plant with zero torque and no holding brake until the drives are
-//! enabled, so the arm falls under gravity between boot and ARM (joint 3: 37 motor rad in the
-//! 0.25 s before ARM of a run that missed 19.5 % of its slots); when boot is slow the session
-//! starts on a falling arm that loses the target from view.
+//! enabled, so the arm falls under gravity between boot and ARM (23-38 motor rad on one joint
+//! in the runs here, 0 with the plant held) and every session starts on a falling arm; in 3 of
+//! 6 runs the target then left the camera's view and the loop did not converge (the other
+//! three: 1.56-2.10 s). Each attempt prints how far the arm moved before ARM.
 //!
 //! Host load decides the guest's timing (whole-guest freezes of 40-150 ms while anything else
 //! runs on the host's CPUs, longer with a second guest on the same CPU): an attempt whose
@@ -85,6 +86,32 @@ struct Attempt {
     missed: f64,
     /// Longest SYNC lateness the bridge saw [us].
     sync_gap_us: f64,
+    /// Largest joint motion before ARM [motor rad] (see the module doc: no brakes).
+    fall_rad: f64,
+}
+
+/// Largest motion of any joint over the statuses before the first session [motor rad];
+/// statuses before the first TPDOs (all zero) are skipped.
+fn motion_before_arm(log: &RunLog) -> f64 {
+    let before: Vec<_> = log
+        .status
+        .iter()
+        .map(|(_, s)| s)
+        .take_while(|s| s.session_id == 0)
+        .filter(|s| s.q_motor.iter().any(|q| *q != 0.0))
+        .collect();
+    let Some(first) = before.first() else {
+        return 0.0;
+    };
+    before
+        .iter()
+        .flat_map(|s| {
+            s.q_motor
+                .iter()
+                .zip(&first.q_motor)
+                .map(|(q, q0)| (q - q0).abs())
+        })
+        .fold(0.0, f64::max)
 }
 
 fn attempt(root: &Path, bins: &Path, k: usize) -> Attempt {
@@ -112,6 +139,8 @@ fn attempt(root: &Path, bins: &Path, k: usize) -> Attempt {
         code: out.status.code(),
         missed: lost / (cycles + lost).max(1.0),
         sync_gap_us: stat_after(&bridge_log, "sync_jitter_us", "max").unwrap_or(f64::INFINITY),
+        fall_rad: RunLog::open(&run.join("run.lcm"))
+            .map_or(f64::INFINITY, |l| motion_before_arm(&l)),
         run,
         text,
         bridge_log,
@@ -127,14 +156,15 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
         let a = attempt(root.path(), &bins, tried.len() + 1);
         let line = format!(
             "attempt {}: exit {:?}, bridge missed {:.2} % of its slots, longest SYNC gap {} us, \
-             watchdog {}",
+             arm fell {:.1} motor rad before ARM, {}",
             tried.len() + 1,
             a.code,
             100.0 * a.missed,
             a.sync_gap_us,
+            a.fall_rad,
             a.bridge_log
                 .lines()
-                .find(|l| l.starts_with("watchdog"))
+                .find(|l| l.starts_with("safety_counts"))
                 .unwrap_or("-")
         );
         eprintln!("{line}");
@@ -155,7 +185,7 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
     let text = &a.text;
 
     // No safety stop: the bridge's watchdog never found the command stream gone.
-    let stops = stat_after(&a.bridge_log, "watchdog", "safety_stops");
+    let stops = stat_after(&a.bridge_log, "safety_counts", "safety_stops");
     assert_eq!(stops, Some(0.0), "{}\n{text}", a.bridge_log);
 
     let log = RunLog::open(&a.run.join("run.lcm")).unwrap();
