@@ -325,8 +325,8 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
 /// The default scenario (Fig 12, constrained optimal KVS) for 4 s with the real controller
 /// and plant: the summary's convergence time and steady RMS equal the ones computed
 /// independently from the log, and meet the Fig 12 scenario test's bounds (converged within
-/// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 1.42-1.69 s,
-/// 12-18 mm; 8 s real-time benches: 1.43-1.78 s, 14-18 mm). The torque excess comes from the
+/// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 1.42-1.70 s,
+/// 7.7-12 mm; 8 s real-time benches: 1.30-1.52 s, 10-13 mm). The torque excess comes from the
 /// RDC demand before the clamp, so the summary shows what the clamped command hides.
 #[test]
 fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() {
@@ -370,7 +370,7 @@ fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() 
     );
     assert_eq!(tq.over_fraction_per_joint.len(), 6);
     // What the clamped command hides: the demand goes over a limit (the scenario test
-    // measured 8-9 % of the steps, worst 37-48 %) while the measured torque stays within them.
+    // measured 10.6-12.7 % of the steps, worst 46-56 %) while the measured torque stays within.
     assert!(
         tq.commands_over_limit > 0 && tq.worst_excess_percent > 0.0,
         "{tq:?}"

@@ -486,10 +486,10 @@ fn fig8_aggressive_jacobian_saturates() {
 /// term (M K_rdc = 1.6-2.1 Nm at K_rdc = 2000, 40-70 % of the J1-J3 limits), the eq 13
 /// feedback, the plant's friction, and the flexible joints' response to the plan's torque steps.
 /// The answer: the QP's torque rows keep `tau_reserve` of each limit back and the feedback
-/// terms are sized to fit in it (K_rdc = 150 on J1-J3, eq 13 kp = 50 /s^2, kd = 10 /s). A 25 %
+/// terms are sized to fit in it (K_rdc = 150 on J1-J3, eq 13 kp = 50 /s^2, kd = 20 /s). A 25 %
 /// reserve (the session-2 setting) passed at arming phase 0 only: at 150, 300, 450, 600 and
 /// 1300 ms the slower arm lost the target from the camera's view and never converged, so the
-/// test now runs every phase below; 15 % converges at all of them.
+/// test now runs every phase below; 15 % converges at all of them (18 % and 20 % did not).
 fn fig12_optimal() -> ControllerConfig {
     let p = root().join("controller/configs/m16ib_constrained.toml");
     let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
@@ -528,39 +528,40 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
         // is seen and any the camera lost.
         assert!(applied >= 200, "{arm_ms} ms: plans applied {applied}");
         assert_eq!(failed, 0, "{arm_ms} ms: QP failures");
-        // Measured 0-64 steps: two frames with the target out of view during the approach.
+        // Measured 0-63 steps: two frames with the target out of view during the approach.
         assert!(
             fallback_steps < 150,
             "{arm_ms} ms: fallback {fallback_steps}"
         );
-        // Tracking converges: measured 1.42-1.69 s, 12-18 mm RMS (the Jacobian law at phase 0:
-        // 0.9 s, 9.3 mm).
+        // Tracking converges: measured 1.42-1.70 s, 7.7-12.0 mm RMS (the Jacobian law at phase
+        // 0: 0.9 s, 9.3 mm).
         let t = f
             .convergence_s
             .unwrap_or_else(|| panic!("{arm_ms} ms: never within 50 mm of the target"));
         assert!(t < 3.0, "{arm_ms} ms: convergence {t} s");
         assert!(f.rms_pos_m < 0.025, "{arm_ms} ms: RMS {} m", f.rms_pos_m);
-        // Torque: measured over the limit on 8.0-9.4 % of steps, worst 37-48 % (J3), and once
-        // tracking (after 2 s) 7.0-8.4 % of steps, worst 26-43 %: the robust term and the
-        // feedback on top of plans at 85 % of the limit. The Jacobian law at the same gain: 12 %
-        // of steps, worst 834 %.
+        // Torque: measured over the limit on 10.6-12.7 % of steps, worst 46-56 % (J3), and
+        // once tracking (after 2 s) 9.0-9.7 % of steps, worst 40-46 %: the robust term and the
+        // feedback on top of plans at 85 % of the limit (eq 13 kd = 10 gave 8.0-9.4 % and
+        // 37-48 %, but 19-21 mm RMS through the stalls below). The Jacobian law at the same
+        // gain: 12 % of steps, worst 834 %.
         assert!(
-            f.sat_share < 0.12,
+            f.sat_share < 0.15,
             "{arm_ms} ms: over the limit on {} of steps",
             f.sat_share
         );
         assert!(
-            f.worst_excess_pct < 60.0,
+            f.worst_excess_pct < 70.0,
             "{arm_ms} ms: worst excess {} %",
             f.worst_excess_pct
         );
         assert!(
-            f.late_share < 0.10,
+            f.late_share < 0.12,
             "{arm_ms} ms: tracking, over on {} of steps",
             f.late_share
         );
         assert!(
-            f.late_worst < 50.0,
+            f.late_worst < 60.0,
             "{arm_ms} ms: tracking, worst excess {} %",
             f.late_worst
         );
@@ -583,10 +584,11 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
 /// Fig 12 as shipped, with the controller stalling as it does on this loaded 2-core machine
 /// in real time (`Stalls`: 1 % of cycles start a 2-13 ms stall, ~7 % of the time; the
 /// longer ones outlast the plant's 5 ms command timeout and drop the arm to zero torque).
-/// The law must still converge and track within the scenario bounds. Measured: 1.59-1.72 s,
-/// 19-21 mm RMS, over the limit on 10.8-12.1 % of steps, worst 57-107 % (the zero-torque
-/// gaps leave errors the feedback must close). The session-2 setting (25 % reserve, K_rdc
-/// 300) is not run here: without stalls it already lost the target at 5 of 8 phases.
+/// The law must still converge and track within the scenario bounds. Measured: 1.58-1.81 s,
+/// 9.6-13.1 mm RMS, over the limit on 13.3-14.1 % of steps, worst 81-107 % (the zero-torque
+/// gaps leave errors the feedback must close); with eq 13 kd = 10 instead of 20: 19-21 mm.
+/// The session-2 setting (25 % reserve, K_rdc 300) is not run here: without stalls it already
+/// lost the target at 5 of 8 phases.
 #[test]
 fn fig12_converges_through_real_time_stalls() {
     let st = Stalls {
@@ -607,7 +609,7 @@ fn fig12_converges_through_real_time_stalls() {
             fallback_steps < 200,
             "{arm_ms} ms: fallback {fallback_steps}"
         );
-        assert!(f.sat_share < 0.15, "{arm_ms} ms: over on {}", f.sat_share);
+        assert!(f.sat_share < 0.18, "{arm_ms} ms: over on {}", f.sat_share);
         assert!(
             f.worst_excess_pct < 150.0,
             "{arm_ms} ms: worst {} %",
