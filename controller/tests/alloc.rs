@@ -59,9 +59,26 @@ fn jacobian_controller_step_does_not_allocate() {
 
 #[test]
 fn optimal_controller_step_with_worker_does_not_allocate() {
+    // With and without the shipped Fig 12 plan lead (held plans, the bridge to them).
+    for lead in [0, 4] {
+        let mut cfg = ControllerConfig::with_rdc(rdc());
+        cfg.kvs_law = KvsLaw::Optimal;
+        cfg.threaded_qp = true;
+        cfg.optimal.plan_lead_steps = lead;
+        let n = count(cfg, 5000);
+        assert_eq!(n, 0, "lead {lead}: {n} allocations in 5000 cycles");
+    }
+}
+
+/// Inline (lockstep): the step itself maps the horizon (arm IK) and solves the QP at each
+/// frame; after the first solve (the warm-up second) clarabel reuses its workspace, so that
+/// allocates nothing either.
+#[test]
+fn optimal_controller_step_inline_does_not_allocate() {
     let mut cfg = ControllerConfig::with_rdc(rdc());
     cfg.kvs_law = KvsLaw::Optimal;
-    cfg.threaded_qp = true;
+    cfg.threaded_qp = false;
+    cfg.optimal.plan_lead_steps = 4;
     let n = count(cfg, 5000);
     assert_eq!(n, 0, "{n} allocations in 5000 cycles");
 }
