@@ -211,13 +211,7 @@ fn inline_plan_applies_its_first_acceleration_at_the_request_step() {
     let tq = vec![Vector3::new(0.1, -0.05, 0.02); n];
     let tqd = vec![Vector3::zeros(); n];
     let mut out = KvsReference3::default();
-    let horizon = Some(HorizonInput {
-        q_tgt: &tq,
-        qd_tgt: &tqd,
-        m: Matrix3::from_diagonal_element(0.01),
-        c: Matrix3::zeros(),
-        g: Vector3::zeros(),
-    });
+    let horizon = Some(unit_horizon(&tq, &tqd));
     let inp = OptimalKvsInputs {
         q: Vector3::zeros(),
         qd: Vector3::zeros(),
@@ -252,6 +246,17 @@ fn impossible_start_velocity_is_reported_infeasible() {
     assert_eq!(plan.status, PlanStatus::Failed);
 }
 
+/// Joint targets with the frozen model M = 0.01 I, C = 0, G = 0.
+fn unit_horizon<'a>(q_tgt: &'a [Vector3<f64>], qd_tgt: &'a [Vector3<f64>]) -> HorizonInput<'a> {
+    HorizonInput {
+        q_tgt,
+        qd_tgt,
+        m: Matrix3::from_diagonal_element(0.01),
+        c: Matrix3::zeros(),
+        g: Vector3::zeros(),
+    }
+}
+
 /// A perfectly tracking plant (q = q_d one step later) driven by OptimalKvs towards a target
 /// moving at constant velocity; returns the final position error and the KVS.
 fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, OptimalKvs) {
@@ -274,13 +279,7 @@ fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, Opti
                 tqd[i] = v_t;
             }
         }
-        let horizon = new_period.then(|| HorizonInput {
-            q_tgt: &tq,
-            qd_tgt: &tqd,
-            m: Matrix3::from_diagonal_element(0.01),
-            c: Matrix3::zeros(),
-            g: Vector3::zeros(),
-        });
+        let horizon = new_period.then(|| unit_horizon(&tq, &tqd));
         kvs.step(k, &OptimalKvsInputs { q, qd, horizon }, &mut out);
         assert!(
             out.q_d
@@ -399,13 +398,7 @@ fn dropping_with_an_uncollected_plan_does_not_hang() {
     let tqd = vec![Vector3::zeros(); n];
     let mut out = KvsReference3::default();
     for k in 0..3 {
-        let horizon = Some(HorizonInput {
-            q_tgt: &tq,
-            qd_tgt: &tqd,
-            m: Matrix3::from_diagonal_element(0.01),
-            c: Matrix3::zeros(),
-            g: Vector3::zeros(),
-        });
+        let horizon = Some(unit_horizon(&tq, &tqd));
         kvs.step(
             k,
             &OptimalKvsInputs {
@@ -437,13 +430,7 @@ fn plan_lead_holds_each_plan_until_its_start_step() {
     let mut out = KvsReference3::default();
     let mut sources = Vec::new();
     for k in 0..6 {
-        let horizon = (k == 0).then(|| HorizonInput {
-            q_tgt: &tq,
-            qd_tgt: &tqd,
-            m: Matrix3::from_diagonal_element(0.01),
-            c: Matrix3::zeros(),
-            g: Vector3::zeros(),
-        });
+        let horizon = (k == 0).then(|| unit_horizon(&tq, &tqd));
         let inp = OptimalKvsInputs {
             q: out.q_d,
             qd: out.qd_d,
@@ -466,13 +453,7 @@ fn plan_lead_holds_each_plan_until_its_start_step() {
     let c = kvs.counters();
     assert_eq!((c.requests, c.plans_applied, c.fallback_steps), (1, 1, 0));
     // Fewer than N + d targets is refused.
-    let short = HorizonInput {
-        q_tgt: &tq[..33],
-        qd_tgt: &tqd[..33],
-        m: Matrix3::from_diagonal_element(0.01),
-        c: Matrix3::zeros(),
-        g: Vector3::zeros(),
-    };
+    let short = unit_horizon(&tq[..33], &tqd[..33]);
     let inp = OptimalKvsInputs {
         q: out.q_d,
         qd: out.qd_d,
