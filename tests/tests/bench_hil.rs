@@ -6,13 +6,10 @@
 //! recorded and decode, the report is written, and the loop converges.
 //!
 //! The scenario's convergence and steady-error bounds (those of the sim topology and the
-//! lockstep Fig 12 test) are asserted on metrics recomputed from the raw log; measured here on
-//! a quiet guest: 2.09 s / 14.3 mm (5 s run) and 2.10 s / 15.7 mm (10 s bench). A known risk:
-//! `virtual-drives` steps the plant with zero torque and no holding brake until the drives are
-//! enabled, so the arm falls under gravity between boot and ARM (23-38 motor rad on one joint
-//! in the runs here, 0 with the plant held) and every session starts on a falling arm; in 3 of
-//! 6 runs the target then left the camera's view and the loop did not converge (the other
-//! three: 1.56-2.10 s). Each attempt prints how far the arm moved before ARM.
+//! lockstep Fig 12 test) are asserted on metrics recomputed from the raw log, and the arm must
+//! stand still under the drives' holding brakes until ARM (before virtual-drives had brakes it
+//! fell 23-38 motor rad there and half the runs lost the target). Measured on a quiet guest
+//! with the bench's `--sync-on-command`: 1.17 s / 15.0 mm, 1.79 s / 13.5 mm, 1.82 s / 13.3 mm.
 //!
 //! Host load decides the guest's timing (whole-guest freezes of 40-150 ms while anything else
 //! runs on the host's CPUs, longer with a second guest on the same CPU): an attempt whose
@@ -183,6 +180,11 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
         a.text
     );
     let text = &a.text;
+    assert!(
+        a.fall_rad < 0.01,
+        "the arm moved {} motor rad before ARM (holding brakes)",
+        a.fall_rad
+    );
 
     // No safety stop: the bridge's watchdog never found the command stream gone.
     let stops = stat_after(&a.bridge_log, "safety_counts", "safety_stops");
