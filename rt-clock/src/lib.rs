@@ -4,9 +4,10 @@
 //!   UML guest (no vDSO there), so a loop reads it once per wake-up.
 //! - [`sleep_until_ns`]: absolute-deadline sleep, so lateness does not accumulate.
 //! - [`make_realtime`]: SCHED_FIFO for the calling thread plus [`lock_memory`]: `mlockall` and
-//!   glibc's `mallopt(M_MMAP_MAX, 0)` / `mallopt(M_TRIM_THRESHOLD, -1)`, so that the heap is
-//!   served from locked `brk` pages and never handed back to the kernel (a freed and re-grown
-//!   page would fault inside the loop). Each step's outcome is reported on its own and none is
+//!   glibc's `mallopt(M_MMAP_MAX, 0)` / `mallopt(M_TRIM_THRESHOLD, -1)` /
+//!   `mallopt(M_ARENA_MAX, 1)`, so that the heap is served from locked `brk` pages of one arena
+//!   and never handed back to the kernel (a freed and re-grown page would fault inside the
+//!   loop), and the calling thread's stack pre-faulted. Each step's outcome is reported on its own and none is
 //!   fatal here: the binary decides, and says so in its log.
 
 use std::fmt;
@@ -78,6 +79,9 @@ pub struct MemoryLock {
     pub no_mmap: io::Result<()>,
     /// `mallopt(M_TRIM_THRESHOLD, -1)`: free never trims the heap, so pages stay resident.
     pub no_trim: io::Result<()>,
+    /// `mallopt(M_ARENA_MAX, 1)`: one heap for all threads, so a worker thread's first
+    /// allocation does not map (and, under MCL_FUTURE, fault in) an arena of its own.
+    pub one_arena: io::Result<()>,
 }
 
 impl MemoryLock {
@@ -87,6 +91,7 @@ impl MemoryLock {
             ("mlockall", &self.mlockall),
             ("mallopt(M_MMAP_MAX, 0)", &self.no_mmap),
             ("mallopt(M_TRIM_THRESHOLD, -1)", &self.no_trim),
+            ("mallopt(M_ARENA_MAX, 1)", &self.one_arena),
         ]
         .into_iter()
         .filter_map(|(name, r)| r.as_ref().err().map(|e| (name, e)))
@@ -94,10 +99,12 @@ impl MemoryLock {
 }
 
 /// Locks the process's memory and stops glibc's allocator from returning heap pages. Every
-/// step is tried even when an earlier one fails.
+/// step is tried even when an earlier one fails. Once locked, 256 KiB of the calling thread's
+/// stack are touched, so the loop's deepest calls do not fault stack pages in mid-cycle.
 pub fn lock_memory() -> MemoryLock {
     // SAFETY: no pointers; a failure only means pages may fault later.
     let mlockall = if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+        prefault_stack();
         Ok(())
     } else {
         Err(io::Error::last_os_error())
@@ -106,13 +113,21 @@ pub fn lock_memory() -> MemoryLock {
         mlockall,
         no_mmap: mallopt(Param::MmapMax, 0),
         no_trim: mallopt(Param::TrimThreshold, -1),
+        one_arena: mallopt(Param::ArenaMax, 1),
     }
+}
+
+#[inline(never)]
+fn prefault_stack() {
+    let mut buf = [0u8; 256 * 1024];
+    std::hint::black_box(&mut buf);
 }
 
 #[derive(Clone, Copy)]
 enum Param {
     MmapMax,
     TrimThreshold,
+    ArenaMax,
 }
 
 #[cfg(target_env = "gnu")]
@@ -120,6 +135,7 @@ fn mallopt(param: Param, value: libc::c_int) -> io::Result<()> {
     let (p, name) = match param {
         Param::MmapMax => (libc::M_MMAP_MAX, "M_MMAP_MAX"),
         Param::TrimThreshold => (libc::M_TRIM_THRESHOLD, "M_TRIM_THRESHOLD"),
+        Param::ArenaMax => (libc::M_ARENA_MAX, "M_ARENA_MAX"),
     };
     // SAFETY: mallopt takes two ints and only changes allocator tunables.
     if unsafe { libc::mallopt(p, value) } == 1 {
@@ -185,6 +201,7 @@ impl fmt::Display for Realtime {
             ("; mlockall", &self.memory.mlockall),
             ("; mallopt(M_MMAP_MAX, 0)", &self.memory.no_mmap),
             ("; mallopt(M_TRIM_THRESHOLD, -1)", &self.memory.no_trim),
+            ("; mallopt(M_ARENA_MAX, 1)", &self.memory.one_arena),
         ] {
             show(f, name, r)?;
         }
@@ -267,6 +284,7 @@ mod tests {
         {
             assert!(m.no_mmap.is_ok(), "{m:?}");
             assert!(m.no_trim.is_ok(), "{m:?}");
+            assert!(m.one_arena.is_ok(), "{m:?}");
         }
         // mlockall needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK.
         if let Err(e) = &m.mlockall {
@@ -290,6 +308,7 @@ mod tests {
                 mlockall: Err(io::Error::from_raw_os_error(libc::EPERM)),
                 no_mmap: Ok(()),
                 no_trim: Err(io::Error::other("refused")),
+                one_arena: Ok(()),
             },
         };
         assert!(!r.is_complete());
@@ -300,9 +319,10 @@ mod tests {
         );
         assert!(line.contains("mallopt(M_MMAP_MAX, 0): ok"), "{line}");
         assert!(
-            line.ends_with("mallopt(M_TRIM_THRESHOLD, -1): FAILED (refused)"),
+            line.contains("mallopt(M_TRIM_THRESHOLD, -1): FAILED (refused)"),
             "{line}"
         );
+        assert!(line.ends_with("mallopt(M_ARENA_MAX, 1): ok"), "{line}");
         let e = r.into_result().unwrap_err();
         assert_eq!(e.kind(), io::ErrorKind::PermissionDenied);
         assert!(e.to_string().starts_with("mlockall: "), "{e}");
@@ -314,6 +334,7 @@ mod tests {
                 mlockall: Ok(()),
                 no_mmap: Ok(()),
                 no_trim: Ok(()),
+                one_arena: Ok(()),
             },
         };
         assert!(

@@ -70,54 +70,17 @@ struct Args {
     camera_time: Option<config::CameraTime>,
 }
 
-/// SCHED_FIFO, glibc heap tunables and mlockall for this thread; each refusal is reported, not
-/// fatal. Called before anything is built: in the UML guest the FIFO bridge and drives left a
-/// time-shared start-up starved (3.7 s from exec to the first cycle, measured), and with
-/// `M_MMAP_MAX` 0 and `M_TRIM_THRESHOLD` -1 the heap comes from `brk` pages that stay mapped
-/// and locked, so a freed and re-grown buffer (the QP worker's) never faults again. One arena
-/// (`M_ARENA_MAX` 1): the worker's allocations do not map a second, 64 MiB-reserved arena.
+/// SCHED_FIFO for this thread, then locked memory with glibc's heap kept resident
+/// (`rt_clock::make_realtime`); each refusal is reported, not fatal. Called before anything is
+/// built: in the UML guest the FIFO bridge and drives left a time-shared start-up starved
+/// (3.7 s from exec to the first cycle, measured), and a heap that never trims or maps keeps
+/// the QP worker's freed and re-grown buffers from faulting again.
 fn make_realtime(priority: i32) {
-    let p = libc::sched_param {
-        sched_priority: priority.clamp(1, 99),
-    };
-    // SAFETY: plain syscalls and glibc calls on the calling thread with valid arguments.
-    unsafe {
-        if libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) != 0 {
-            eprintln!(
-                "controller: SCHED_FIFO {} not permitted ({}); running time-shared",
-                p.sched_priority,
-                std::io::Error::last_os_error()
-            );
-        } else {
-            eprintln!("controller: SCHED_FIFO priority {}", p.sched_priority);
-        }
-        let tunables = [
-            (libc::M_MMAP_MAX, 0, "M_MMAP_MAX 0"),
-            (libc::M_TRIM_THRESHOLD, -1, "M_TRIM_THRESHOLD -1"),
-            (libc::M_ARENA_MAX, 1, "M_ARENA_MAX 1"),
-        ];
-        for (param, value, name) in tunables {
-            if libc::mallopt(param, value) != 1 {
-                eprintln!("controller: mallopt({name}) refused");
-            }
-        }
-        if libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) != 0 {
-            eprintln!(
-                "controller: mlockall not permitted ({}); pages may fault in the loop",
-                std::io::Error::last_os_error()
-            );
-        } else {
-            prefault_stack();
-            eprintln!("controller: memory locked");
-        }
+    let rt = rt_clock::make_realtime(priority.clamp(1, 99));
+    eprintln!("controller: {rt}");
+    if rt.fifo.is_err() {
+        eprintln!("controller: running time-shared");
     }
-}
-
-/// Touches 256 KiB of this thread's stack once, so the cycle's deeper calls (QP fallback,
-/// RNEA) do not fault stack pages in under MCL_FUTURE mid-cycle.
-fn prefault_stack() {
-    let mut buf = [0u8; 256 * 1024];
-    std::hint::black_box(&mut buf);
 }
 
 /// Set by SIGINT / SIGTERM: the loop ends at the next cycle and the summary is printed.
@@ -140,31 +103,9 @@ fn stopping() -> bool {
     STOP.load(Ordering::Relaxed)
 }
 
+/// CLOCK_MONOTONIC in ns, signed for the deadline arithmetic below.
 fn monotonic_ns() -> i64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec * 1_000_000_000 + ts.tv_nsec
-}
-
-fn sleep_until_ns(t: i64) {
-    let ts = libc::timespec {
-        tv_sec: t / 1_000_000_000,
-        tv_nsec: t % 1_000_000_000,
-    };
-    // SAFETY: valid timespec; absolute sleep on CLOCK_MONOTONIC, retried on EINTR.
-    while unsafe {
-        libc::clock_nanosleep(
-            libc::CLOCK_MONOTONIC,
-            libc::TIMER_ABSTIME,
-            &ts,
-            std::ptr::null_mut(),
-        )
-    } == libc::EINTR
-    {}
+    rt_clock::now_ns() as i64
 }
 
 fn main() {
@@ -257,7 +198,7 @@ fn realtime(lcm: &mut lcm::Lcm, node: &mut ControllerNode, cycles: u64) -> anyho
             break;
         }
         deadline += PERIOD_NS;
-        sleep_until_ns(deadline);
+        rt_clock::sleep_until_ns(deadline as u64);
         let start = monotonic_ns();
         let late = start - deadline;
         node.woke_late(late / 1000, PERIOD_NS / 1000);
