@@ -252,6 +252,12 @@ impl Controller {
         self.optimal.as_ref().map(|o| o.counters())
     }
 
+    /// The optimal law's J1-J3 reference of the last step (with its plan feedforward), or None
+    /// under the Jacobian law.
+    pub fn optimal_reference(&self) -> Option<&KvsReference3> {
+        self.optimal.as_ref().map(|_| &self.ref3)
+    }
+
     /// Solve time of the newest QP plan the optimal law received [s]; `None` for the Jacobian
     /// law. For the binary's controller status.
     pub fn optimal_last_solve_time(&self) -> Option<f64> {

@@ -72,15 +72,22 @@ fn optimal_controller_step_with_worker_does_not_allocate() {
 
 /// Inline (lockstep): the step itself maps the horizon (arm IK) and solves the QP at each
 /// frame; after the first solve (the warm-up second) clarabel reuses its workspace, so that
-/// allocates nothing either.
+/// allocates nothing either, with and without the shipped Fig 12 jerk term (its P has the
+/// off-diagonal entries; each solve only adds to q).
 #[test]
 fn optimal_controller_step_inline_does_not_allocate() {
-    let mut cfg = ControllerConfig::with_rdc(rdc());
-    cfg.kvs_law = KvsLaw::Optimal;
-    cfg.threaded_qp = false;
-    cfg.optimal.plan_lead_steps = 4;
-    let n = count(cfg, 5000);
-    assert_eq!(n, 0, "{n} allocations in 5000 cycles");
+    for jerk_weight in [0.0, 1e-4] {
+        let mut cfg = ControllerConfig::with_rdc(rdc());
+        cfg.kvs_law = KvsLaw::Optimal;
+        cfg.threaded_qp = false;
+        cfg.optimal.plan_lead_steps = 4;
+        cfg.optimal.jerk_weight = jerk_weight;
+        let n = count(cfg, 5000);
+        assert_eq!(
+            n, 0,
+            "jerk_weight {jerk_weight}: {n} allocations in 5000 cycles"
+        );
+    }
 }
 
 /// The online omega fit (window regression + matrix-exponential rediscretisation at every

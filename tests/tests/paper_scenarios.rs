@@ -109,6 +109,25 @@ struct Figures {
     /// (diagnostics: times depend on the machine's load and are never asserted).
     qp_iterations: Vec<u32>,
     qp_times: Vec<f64>,
+    /// Optimal law, J1-J3: where the pre-clamp excess comes from (see [`Split`]).
+    split: Option<Split>,
+}
+
+/// The optimal law's J1-J3 torque split into its terms, averaged over the steps a joint was
+/// over its limit: `plan` = rnea(q, qd, plan qdd) + friction (what eq 12 bounds, at the measured
+/// state), `fb` = the eq 13 feedback's share M (kp e + kd e_dot), `rbst` = the RDC robust term;
+/// each signed along the command, in % of the limit. `when`: the over-limit steps by steps since
+/// the active plan started (0-3, 4-10, 11-21, 22-32, extension or no plan).
+#[derive(Debug, Clone, PartialEq, Default)]
+struct Split {
+    over: [usize; 3],
+    plan: [f64; 3],
+    fb: [f64; 3],
+    rbst: [f64; 3],
+    /// Steps on which the plan term alone exceeded (1 - tau_reserve) and 1.0 of the limit.
+    plan_over_keep: [usize; 3],
+    plan_over_lim: [usize; 3],
+    when: [usize; 5],
 }
 
 /// Runs `cfg` on `scenario` for `seconds` of simulated time, lockstep.
@@ -177,6 +196,10 @@ fn run_armed_at(
     let mut ref_err_max = 0.0f64;
     let (mut qp_iterations, mut qp_times) = (Vec::new(), Vec::new());
     let mut applied_before = 0;
+    let mut split = ctl.optimal_reference().map(|_| Split::default());
+    let keep = 1.0 - ctl.config().optimal.tau_reserve;
+    let mut fric = [0.0; 6];
+    let mut fdata = robot_model::Data::new(&model);
     let gear: Vec<f64> = (0..3).map(|j| model.gear_ratio(j)).collect();
     let mut rng: u64 = 0x9E37_79B9_7F4A_7C15;
     let (mut stall_left, mut missed, mut held) = (0u64, 0i64, None);
@@ -261,6 +284,46 @@ fn run_armed_at(
             Coordinates::Motor,
         )
         .expect("rnea");
+        if let (Some(r3), Some(sp)) = (ctl.optimal_reference(), split.as_mut()) {
+            let mut acc = out.reference.qdd_d;
+            acc[..3].copy_from_slice(r3.qdd_ff.as_slice());
+            let tff = robot_model::rnea(&model, &mut fdata, &q, &qd, &acc, Coordinates::Motor)
+                .expect("rnea");
+            model
+                .friction(&qd, Coordinates::Motor, &mut fric)
+                .expect("friction");
+            let mut any = false;
+            for j in 0..3 {
+                let lim = limits[j];
+                let plan = tff[j] + fric[j];
+                if plan.abs() > keep * lim {
+                    sp.plan_over_keep[j] += 1;
+                }
+                if plan.abs() > lim {
+                    sp.plan_over_lim[j] += 1;
+                }
+                let t = out.rdc.tau_unclamped[j];
+                if t.abs() <= lim {
+                    continue;
+                }
+                any = true;
+                let sg = t.signum() * 100.0 / lim;
+                sp.over[j] += 1;
+                sp.plan[j] += sg * plan;
+                sp.fb[j] += sg * (tref[j] - tff[j]);
+                sp.rbst[j] += sg * (t - tref[j] - fric[j]);
+            }
+            if any {
+                let b = match r3.plan_step {
+                    0..=3 => 0,
+                    4..=10 => 1,
+                    11..=21 => 2,
+                    22..=32 => 3,
+                    _ => 4,
+                };
+                sp.when[b] += 1;
+            }
+        }
         for j in 0..6 {
             let e = ex(j);
             if e > 0.0 {
@@ -341,6 +404,15 @@ fn run_armed_at(
         ref_err_max,
         qp_iterations,
         qp_times,
+        split: split.map(|mut sp| {
+            for j in 0..3 {
+                let n = sp.over[j].max(1) as f64;
+                sp.plan[j] /= n;
+                sp.fb[j] /= n;
+                sp.rbst[j] /= n;
+            }
+            sp
+        }),
     }
 }
 
@@ -371,6 +443,19 @@ fn report(name: &str, f: &Figures) {
         pc(&f.ref_share, 100.0),
         pc(&f.ref_worst, 1.0)
     );
+    if let Some(sp) = &f.split {
+        let r = |v: [f64; 3]| v.map(|x| (x * 10.0).round() / 10.0);
+        println!(
+            "  J1-J3 over-limit steps {:?}: mean plan {:?} + feedback {:?} + robust {:?} % of the limit; plan term alone over (1 - reserve) on {:?}, over the limit on {:?} steps; by steps since plan start (0-3, 4-10, 11-21, 22-32, other) {:?}",
+            sp.over,
+            r(sp.plan),
+            r(sp.fb),
+            r(sp.rbst),
+            sp.plan_over_keep,
+            sp.plan_over_lim,
+            sp.when
+        );
+    }
     if !f.qp_iterations.is_empty() {
         let mut it = f.qp_iterations.clone();
         it.sort();
@@ -528,43 +613,51 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
         // is seen and any the camera lost.
         assert!(applied >= 200, "{arm_ms} ms: plans applied {applied}");
         assert_eq!(failed, 0, "{arm_ms} ms: QP failures");
-        // Measured 0-63 steps: two frames with the target out of view during the approach.
+        // Measured 0 steps (63 at two phases with jerk_weight 0: two frames with the target out
+        // of view during the slower approach).
         assert!(
             fallback_steps < 150,
             "{arm_ms} ms: fallback {fallback_steps}"
         );
-        // Tracking converges: measured 1.42-1.70 s, 7.7-12.0 mm RMS (the Jacobian law at phase
-        // 0: 0.9 s, 9.3 mm).
+        // Tracking converges: measured 0.75-0.88 s, 12.4-13.0 mm RMS (jerk_weight 0: 1.42-1.70 s,
+        // 7.7-12.0 mm; the Jacobian law at phase 0: 0.9 s, 9.3 mm).
         let t = f
             .convergence_s
             .unwrap_or_else(|| panic!("{arm_ms} ms: never within 50 mm of the target"));
         assert!(t < 3.0, "{arm_ms} ms: convergence {t} s");
         assert!(f.rms_pos_m < 0.025, "{arm_ms} ms: RMS {} m", f.rms_pos_m);
-        // Torque: measured over the limit on 10.6-12.7 % of steps, worst 46-56 % (J3), and
-        // once tracking (after 2 s) 9.0-9.7 % of steps, worst 40-46 %: the robust term and the
-        // feedback on top of plans at 85 % of the limit (eq 13 kd = 10 gave 8.0-9.4 % and
-        // 37-48 %, but 19-21 mm RMS through the stalls below). The Jacobian law at the same
-        // gain: 12 % of steps, worst 834 %.
+        // Torque: measured over the limit on 0.3-0.7 % of steps, worst 7.4-14.3 % (J2/J3, in
+        // the approach), none once tracking (after 2 s). With jerk_weight 0: 10.6-12.7 % of
+        // steps, worst 46-56 % (J3), after 2 s 9.0-9.7 %, worst 40-46 %; the split showed plans
+        // at their 85 % bound plus eq 13 feedback (16-22 % of the limit) and robust term
+        // (4-6 %), 55-60 % of those steps within 3 steps of a plan start, where the plan
+        // reversed its acceleration in one step. The Jacobian law at the same gain: 12 % of
+        // steps, worst 834 %.
         assert!(
-            f.sat_share < 0.15,
+            f.sat_share < 0.02,
             "{arm_ms} ms: over the limit on {} of steps",
             f.sat_share
         );
         assert!(
-            f.worst_excess_pct < 70.0,
+            f.worst_excess_pct < 25.0,
             "{arm_ms} ms: worst excess {} %",
             f.worst_excess_pct
         );
         assert!(
-            f.late_share < 0.12,
+            f.late_share < 0.005,
             "{arm_ms} ms: tracking, over on {} of steps",
             f.late_share
         );
         assert!(
-            f.late_worst < 60.0,
+            f.late_worst < 10.0,
             "{arm_ms} ms: tracking, worst excess {} %",
             f.late_worst
         );
+        // The plan's own torque at the measured state never exceeds a limit (eq 12's frozen,
+        // simplified model errs by less than the 15 % reserve); measured 0 steps (10-11 on J3
+        // at two phases with jerk_weight 0).
+        let sp = f.split.as_ref().expect("optimal law split");
+        assert_eq!(sp.plan_over_lim, [0; 3], "{arm_ms} ms: plan term over");
         assert!(
             f.worst_excess_pct < 0.1 * a.worst_excess_pct,
             "{} vs {}",
@@ -584,9 +677,10 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
 /// Fig 12 as shipped, with the controller stalling as it does on this loaded 2-core machine
 /// in real time (`Stalls`: 1 % of cycles start a 2-13 ms stall, ~7 % of the time; the
 /// longer ones outlast the plant's 5 ms command timeout and drop the arm to zero torque).
-/// The law must still converge and track within the scenario bounds. Measured: 1.58-1.81 s,
-/// 9.6-13.1 mm RMS, over the limit on 13.3-14.1 % of steps, worst 81-107 % (the zero-torque
-/// gaps leave errors the feedback must close); with eq 13 kd = 10 instead of 20: 19-21 mm.
+/// The law must still converge and track within the scenario bounds. Measured: 0.73-0.91 s,
+/// 12.6-13.0 mm RMS, over the limit on 0.7-0.9 % of steps, worst 16-55 % (the zero-torque
+/// gaps leave errors the feedback must close); with jerk_weight 0: 1.58-1.81 s, 9.6-13.1 mm,
+/// 13.3-14.1 %, worst 81-107 %; with eq 13 kd = 10 instead of 20 (and jerk_weight 0): 19-21 mm.
 /// The session-2 setting (25 % reserve, K_rdc 300) is not run here: without stalls it already
 /// lost the target at 5 of 8 phases.
 #[test]
@@ -609,9 +703,9 @@ fn fig12_converges_through_real_time_stalls() {
             fallback_steps < 200,
             "{arm_ms} ms: fallback {fallback_steps}"
         );
-        assert!(f.sat_share < 0.18, "{arm_ms} ms: over on {}", f.sat_share);
+        assert!(f.sat_share < 0.03, "{arm_ms} ms: over on {}", f.sat_share);
         assert!(
-            f.worst_excess_pct < 150.0,
+            f.worst_excess_pct < 80.0,
             "{arm_ms} ms: worst {} %",
             f.worst_excess_pct
         );

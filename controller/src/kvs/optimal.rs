@@ -65,6 +65,12 @@ pub struct OptimalKvsConfig {
     /// estimate stays within (1 - share) tau_max, leaving the rest for what eq 12 does not see
     /// (the eq 13 feedback, the RDC robust term, friction, the frozen and simplified M, C, G).
     pub tau_reserve: f64,
+    /// Weight of the acceleration change between steps, sum (qdd_d(i) - qdd_d(i - 1))^2, with
+    /// qdd_d(-1) the running plan's acceleration at the start step [s^4]. 0: the paper's cost.
+    /// A plan that reverses its acceleration in one step (both sides at the eq 12 bound) excites
+    /// what eq 12 does not model (joint flexibility), and the eq 13 feedback then adds its
+    /// correction on top of a plan already at the limit.
+    pub jerk_weight: f64,
     /// Eq 13 state feedback: qdd_d += kp (q_db - q) + kd (qd_db - qd) [1/s^2, 1/s].
     pub feedback_kp: [f64; 3],
     pub feedback_kd: [f64; 3],
@@ -100,6 +106,7 @@ impl Default for OptimalKvsConfig {
             v_max: [30.0; 3],
             tau_max: [4.0, 4.0, 2.0],
             tau_reserve: 0.0,
+            jerk_weight: 0.0,
             feedback_kp: [400.0; 3],
             feedback_kd: [40.0; 3],
             plan_lead_steps: 0,
@@ -166,6 +173,7 @@ impl OptimalKvsConfig {
                 format!("must be in [0, 1), got {}", self.tau_reserve),
             ));
         }
+        nonneg("kvs.optimal.jerk_weight", self.jerk_weight)?;
         for v in self.feedback_kp {
             nonneg("kvs.optimal.feedback_kp", v)?;
         }
@@ -194,6 +202,8 @@ pub struct QpProblem {
     pub n: usize,
     pub q0: Vector3<f64>,
     pub qd0: Vector3<f64>,
+    /// The running plan's acceleration at the start step (the jerk term's qdd_d(-1)).
+    pub qdd0: Vector3<f64>,
     /// q_tgt(i), qd_tgt(i) for i = 1..=n at index i - 1.
     pub q_tgt: [Vector3<f64>; MAX_HORIZON],
     pub qd_tgt: [Vector3<f64>; MAX_HORIZON],
@@ -218,6 +228,7 @@ impl Default for QpProblem {
             n: 0,
             q0: Vector3::zeros(),
             qd0: Vector3::zeros(),
+            qdd0: Vector3::zeros(),
             q_tgt: [Vector3::zeros(); MAX_HORIZON],
             qd_tgt: [Vector3::zeros(); MAX_HORIZON],
             m: Matrix3::identity(),
@@ -403,7 +414,11 @@ impl OptimalKvsQp {
                 pdiag[STAGE * j + 3 + a] = w * cfg.mu;
             }
         }
-        let p = CscMatrix::new(nvar, nvar, (0..=nvar).collect(), (0..nvar).collect(), pdiag);
+        let p = if cfg.jerk_weight > 0.0 {
+            Self::jerk_hessian(n, cfg.dt, cfg.jerk_weight, &pdiag)
+        } else {
+            CscMatrix::new(nvar, nvar, (0..=nvar).collect(), (0..nvar).collect(), pdiag)
+        };
         Ok(Self {
             n,
             p,
@@ -413,6 +428,52 @@ impl OptimalKvsQp {
             time_limited: true,
             cfg,
         })
+    }
+
+    /// The upper triangle of P with the jerk term added to the diagonal `pdiag`. With v_k the
+    /// velocity variable qd_k (k = 1..=N, qd_0 fixed) the residuals are
+    /// r_0 = (v_1 - qd_0) / T - qdd0 and r_j = (v_{j+1} - 2 v_j + v_{j-1}) / T, so the term
+    /// couples each velocity with the two before and after it (per axis); the constant parts
+    /// go into q (`fill_vectors`).
+    fn jerk_hessian(n: usize, t: f64, w: f64, pdiag: &[f64]) -> CscMatrix<f64> {
+        let nvar = STAGE * n;
+        let vel = |k: usize, a: usize| STAGE * (k - 1) + 3 + a;
+        let mut cols: Vec<std::collections::BTreeMap<usize, f64>> = (0..nvar)
+            .map(|c| std::collections::BTreeMap::from([(c, pdiag[c])]))
+            .collect();
+        for a in 0..3 {
+            for j in 0..n {
+                // Coefficients of r_j on the velocity variables (k >= 1 only).
+                let mut terms = [(0usize, 0.0f64); 3];
+                let mut m = 0;
+                for (k, c) in [(j + 1, 1.0), (j, -2.0), (j.wrapping_sub(1), 1.0)] {
+                    if j == 0 && k != 1 {
+                        continue;
+                    }
+                    if (1..=n).contains(&k) {
+                        terms[m] = (vel(k, a), c / t);
+                        m += 1;
+                    }
+                }
+                for &(ra, ca) in &terms[..m] {
+                    for &(rb, cb) in &terms[..m] {
+                        if ra <= rb {
+                            *cols[rb].entry(ra).or_insert(0.0) += w * ca * cb;
+                        }
+                    }
+                }
+            }
+        }
+        let mut colptr = vec![0];
+        let (mut rowval, mut nzval) = (Vec::new(), Vec::new());
+        for col in cols {
+            for (r, v) in col {
+                rowval.push(r);
+                nzval.push(v);
+            }
+            colptr.push(rowval.len());
+        }
+        CscMatrix::new(nvar, nvar, colptr, rowval, nzval)
     }
 
     /// Same as [`OptimalKvsQp::new`], choosing whether the wall-time limit applies.
@@ -518,6 +579,19 @@ impl OptimalKvsQp {
             for a in 0..3 {
                 self.qv[STAGE * j + a] = -w * pr.q_tgt[j][a];
                 self.qv[STAGE * j + 3 + a] = -w * mu * pr.qd_tgt[j][a];
+            }
+        }
+        if self.cfg.jerk_weight > 0.0 {
+            // Linear parts of r_0 = v_1 / T - (qd0 / T + qdd0) and r_1 = ... + qd0 / T.
+            let w = self.cfg.jerk_weight;
+            for a in 0..3 {
+                let d0 = -(pr.qd0[a] / t + pr.qdd0[a]);
+                let d1 = pr.qd0[a] / t;
+                self.qv[3 + a] += w * d0 / t;
+                if n > 1 {
+                    self.qv[3 + a] -= 2.0 * w * d1 / t;
+                    self.qv[STAGE + 3 + a] += w * d1 / t;
+                }
             }
         }
         let cfg = &self.cfg;
@@ -774,6 +848,11 @@ pub struct KvsReference3 {
     pub q_d: Vector3<f64>,
     pub qd_d: Vector3<f64>,
     pub qdd_d: Vector3<f64>,
+    /// The plan's own acceleration in `qdd_d`, before the eq 13 feedback (diagnostics: splits
+    /// the RDC torque into plan, feedback and robust shares).
+    pub qdd_ff: Vector3<f64>,
+    /// Steps since the active plan started (N and beyond: its extension); -1 without a plan.
+    pub plan_step: i64,
     pub source: ReferenceSource,
     /// Latest plan's solve time [s] (diagnostics).
     pub last_solve_time: f64,
@@ -945,6 +1024,8 @@ impl OptimalKvs {
             q_d: q,
             qd_d: qd,
             qdd_d: Vector3::zeros(),
+            qdd_ff: Vector3::zeros(),
+            plan_step: -1,
             source: ReferenceSource::Hold,
             last_solve_time: self.last.last_solve_time,
             last_iterations: self.last.last_iterations,
@@ -1134,6 +1215,8 @@ impl OptimalKvs {
         out.q_d = x_q;
         out.qd_d = x_qd;
         out.qdd_d = qdd;
+        out.qdd_ff = u;
+        out.plan_step = self.plan_start.map_or(-1, |s| now_step - s);
         out.source = source;
         out.last_solve_time = self.last.last_solve_time;
         out.last_iterations = self.last.last_iterations;
@@ -1162,9 +1245,13 @@ impl OptimalKvs {
         // x_0: where the reference will be at the plan's start. The active plan (or its
         // extension) gives it exactly; otherwise constant velocity from this step's state.
         let start = now_step + d as i64;
-        let (q0, qd0) = match self.plan_state(start) {
-            Some((pq, pqd, _, _)) if d > 0 => (pq, pqd),
-            _ => (x_q + x_qd * (d as f64 * self.cfg.dt), x_qd),
+        let (q0, qd0, qdd0) = match self.plan_state(start) {
+            Some((pq, pqd, pu, _)) if d > 0 => (pq, pqd, pu),
+            _ => (
+                x_q + x_qd * (d as f64 * self.cfg.dt),
+                x_qd,
+                Vector3::zeros(),
+            ),
         };
         let id = self.next_id;
         self.next_id += 1;
@@ -1174,6 +1261,7 @@ impl OptimalKvs {
         r.start = start;
         r.q0 = q0;
         r.qd0 = qd0;
+        r.qdd0 = qdd0;
         r.q_meas = q_meas;
         r.qd_meas = qd_meas;
         match h {

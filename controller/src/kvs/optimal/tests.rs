@@ -46,8 +46,21 @@ fn unconstrained_reference(cfg: &OptimalKvsConfig, pr: &QpProblem) -> DVector<f6
         let wv = DMatrix::from_diagonal(&(w.clone() * cfg.mu));
         let eq = DVector::from_fn(n, |i, _| pr.q_tgt[i][a]) - q_free;
         let ev = DVector::from_fn(n, |i, _| pr.qd_tgt[i][a]) - v_free;
-        let h = gq.transpose() * &wq * &gq + gv.transpose() * &wv * &gv;
-        let g = gq.transpose() * &wq * eq + gv.transpose() * &wv * ev;
+        // Jerk term: 1/2 w |D u - e0|^2 with (D u)_j = u_j - u_{j-1}, e0 = (qdd0, 0, ...).
+        let dm = DMatrix::from_fn(n, n, |i, j| {
+            if i == j {
+                1.0
+            } else if i == j + 1 {
+                -1.0
+            } else {
+                0.0
+            }
+        });
+        let mut e0 = DVector::zeros(n);
+        e0[0] = pr.qdd0[a];
+        let wj = cfg.jerk_weight;
+        let h = gq.transpose() * &wq * &gq + gv.transpose() * &wv * &gv + dm.transpose() * &dm * wj;
+        let g = gq.transpose() * &wq * eq + gv.transpose() * &wv * ev + dm.transpose() * e0 * wj;
         let u = h.cholesky().unwrap().solve(&g);
         for j in 0..n {
             u_all[3 * j + a] = u[j];
@@ -90,6 +103,60 @@ fn unconstrained_solution_matches_dense_condensed_solve() {
         assert!((q - plan.q[j]).amax() < 1e-7);
         assert!((qd - plan.qd[j]).amax() < 1e-6);
     }
+}
+
+/// The jerk term (`jerk_weight`) is the cost 1/2 w sum (qdd(j) - qdd(j - 1))^2 with qdd(-1) =
+/// `qdd0`: the sparse solve matches the dense reference with it, and it smooths the plan (the
+/// largest step-to-step change, counting the jump from `qdd0`, shrinks).
+#[test]
+fn jerk_term_matches_dense_reference_and_smooths_the_plan() {
+    let base = OptimalKvsConfig {
+        v_max: [1e4; 3],
+        tau_max: [1e6; 3],
+        ..OptimalKvsConfig::default()
+    };
+    let mut pr = problem(
+        &base,
+        Vector3::new(0.3, -0.2, 0.1),
+        Vector3::new(1.0, 0.0, -0.5),
+    );
+    pr.qd0 = Vector3::new(0.2, 0.1, 0.0);
+    pr.qdd0 = Vector3::new(-50.0, 20.0, 0.0);
+    let max_jump = |plan: &QpPlan| {
+        let mut prev = pr.qdd0;
+        let mut m = 0.0f64;
+        for j in 0..base.horizon {
+            m = m.max((plan.qdd[j] - prev).amax());
+            prev = plan.qdd[j];
+        }
+        m
+    };
+    let mut jumps = Vec::new();
+    for w in [0.0, 1e-6, 1e-4] {
+        let cfg = OptimalKvsConfig {
+            jerk_weight: w,
+            ..base.clone()
+        };
+        let mut qp = OptimalKvsQp::with_time_limit(cfg.clone(), false).unwrap();
+        let mut plan = QpPlan::default();
+        qp.solve(&pr, &mut plan);
+        assert_eq!(plan.status, PlanStatus::Solved, "w {w}");
+        let u_ref = unconstrained_reference(&cfg, &pr);
+        let scale = u_ref.amax();
+        let worst = (0..cfg.horizon)
+            .flat_map(|j| (0..3).map(move |a| (j, a)))
+            .map(|(j, a)| (plan.qdd[j][a] - u_ref[3 * j + a]).abs())
+            .fold(0.0f64, f64::max);
+        assert!(
+            worst < 1e-4 * scale,
+            "w {w}: worst {worst} of scale {scale}"
+        );
+        jumps.push(max_jump(&plan));
+    }
+    assert!(
+        jumps[1] < 0.5 * jumps[0] && jumps[2] < 0.5 * jumps[1],
+        "largest qdd step change per weight 0, 1e-6, 1e-4: {jumps:?}"
+    );
 }
 
 #[test]
