@@ -25,56 +25,24 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use common::{field, q, vcan};
+use common::{build_sibling, field, q, vcan};
 use hil_tests::Cmd;
+use hil_tests::sections::Sections;
 use hil_tests::vcan::VcanOptions;
 
 const PROBE: &str = env!("CARGO_BIN_EXE_bridge-probe");
 const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 
 struct Run {
-    sections: BTreeMap<String, (String, i32)>,
+    sections: Sections,
     trace: String,
     /// The bridge's own `--candump` log of the `main` program.
     candump: String,
     stderr: String,
-}
-
-/// Builds `package`'s binary `bin` with this test's profile; returns its path.
-fn build_bin(package: &str, bin: &str) -> PathBuf {
-    let dir = Path::new(PROBE).parent().expect("probe has a directory");
-    let profile = dir
-        .file_name()
-        .and_then(|p| p.to_str())
-        .unwrap_or("debug")
-        .to_string();
-    let cargo = option_env!("CARGO").unwrap_or("cargo");
-    let mut c = Command::new(cargo);
-    c.current_dir(WORKSPACE)
-        .args(["build", "-p", package, "--bin", bin]);
-    match profile.as_str() {
-        "debug" => {}
-        "release" => {
-            c.arg("--release");
-        }
-        p => {
-            c.args(["--profile", p]);
-        }
-    }
-    let out = c.output().expect("running cargo build");
-    assert!(
-        out.status.success(),
-        "cargo build -p {package} --bin {bin} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let path = dir.join(bin);
-    assert!(path.is_file(), "{} missing after the build", path.display());
-    path
 }
 
 fn run() -> &'static Run {
@@ -83,8 +51,8 @@ fn run() -> &'static Run {
 }
 
 fn boot_and_run() -> Run {
-    let vd = build_bin("sim-plant", "virtual-drives");
-    let hb = build_bin("hil-bridge", "hil-bridge");
+    let vd = build_sibling(PROBE, "sim-plant", "virtual-drives");
+    let hb = build_sibling(PROBE, "hil-bridge", "hil-bridge");
     let work = tempfile::Builder::new()
         .prefix("hil-bridge-vcan-")
         .tempdir()
@@ -192,7 +160,7 @@ fn boot_and_run() -> Run {
         Ok(r) => r,
         Err(e) => {
             return Run {
-                sections: BTreeMap::new(),
+                sections: Sections::default(),
                 trace: String::new(),
                 candump: String::new(),
                 stderr: format!("harness error: {e}"),
@@ -200,20 +168,7 @@ fn boot_and_run() -> Run {
         }
     };
     let stdout = out.stdout_str();
-    let mut sections = BTreeMap::new();
-    let mut name = String::new();
-    let mut body = String::new();
-    for line in stdout.lines() {
-        if let Some(n) = line.strip_prefix("== ") {
-            name = n.to_string();
-            body.clear();
-        } else if let Some(s) = line.strip_prefix("status=") {
-            sections.insert(name.clone(), (body.clone(), s.parse().unwrap_or(-1)));
-        } else {
-            body.push_str(line);
-            body.push('\n');
-        }
-    }
+    let sections = Sections::parse(&stdout);
     eprintln!(
         "hil-bridge vcan: backend={} setup={:?} total={:.2?}\n--- stdout\n{stdout}\n--- stderr\n{}",
         env.backend_name(),
@@ -231,10 +186,11 @@ fn boot_and_run() -> Run {
 
 fn section(name: &str) -> &'static str {
     let r = run();
-    let (body, _) = r
+    let body = &r
         .sections
         .get(name)
-        .unwrap_or_else(|| panic!("no `{name}` section; stderr:\n{}", r.stderr));
+        .unwrap_or_else(|| panic!("no `{name}` section; stderr:\n{}", r.stderr))
+        .body;
     assert!(
         body.contains("probe_status=0") && body.contains("bridge_status=0"),
         "{name}: a process failed:\n{body}"

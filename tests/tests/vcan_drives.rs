@@ -18,12 +18,12 @@
 mod common;
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 use std::sync::OnceLock;
 use std::time::Duration;
 
-use common::{field, q, vcan};
+use common::{build_sibling, field, q, vcan};
 use hil_tests::Cmd;
 use hil_tests::sections::Sections;
 use hil_tests::vcan::VcanOptions;
@@ -43,47 +43,13 @@ struct Run {
     stderr: String,
 }
 
-/// Builds `virtual-drives` with the profile this test was built with; returns its path.
-fn drives_bin() -> PathBuf {
-    let dir = Path::new(TEST_MASTER)
-        .parent()
-        .expect("test-master has a directory");
-    let profile = dir
-        .file_name()
-        .and_then(|p| p.to_str())
-        .unwrap_or("debug")
-        .to_string();
-    let cargo = option_env!("CARGO").unwrap_or("cargo");
-    let mut c = Command::new(cargo);
-    c.current_dir(WORKSPACE)
-        .args(["build", "-p", "sim-plant", "--bin", "virtual-drives"]);
-    match profile.as_str() {
-        "debug" => {}
-        "release" => {
-            c.arg("--release");
-        }
-        p => {
-            c.args(["--profile", p]);
-        }
-    }
-    let out = c.output().expect("running cargo build for virtual-drives");
-    assert!(
-        out.status.success(),
-        "cargo build -p sim-plant --bin virtual-drives failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let bin = dir.join("virtual-drives");
-    assert!(bin.is_file(), "{} missing after the build", bin.display());
-    bin
-}
-
 fn run() -> &'static Run {
     static RUN: OnceLock<Run> = OnceLock::new();
     RUN.get_or_init(boot_and_run)
 }
 
 fn boot_and_run() -> Run {
-    let vd = drives_bin();
+    let vd = build_sibling(TEST_MASTER, "sim-plant", "virtual-drives");
     let work = tempfile::Builder::new()
         .prefix("hil-vcan-drives-")
         .tempdir()

@@ -46,3 +46,34 @@ pub fn field<'a>(line: &'a str, key: &str) -> Option<&'a str> {
 pub fn q(s: &str) -> String {
     format!("'{}'", s.replace('\'', "'\\''"))
 }
+
+/// Builds `package`'s binary `bin` in the profile of `beside` (a binary of this test's build,
+/// e.g. `env!("CARGO_BIN_EXE_test-master")`), so guest programs and the test match; returns
+/// the binary's path next to `beside`.
+pub fn build_sibling(beside: &str, package: &str, bin: &str) -> std::path::PathBuf {
+    let dir = std::path::Path::new(beside)
+        .parent()
+        .unwrap_or_else(|| panic!("{beside} has no directory"));
+    let profile = dir.file_name().and_then(|p| p.to_str()).unwrap_or("debug");
+    let mut c = std::process::Command::new(option_env!("CARGO").unwrap_or("cargo"));
+    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))
+        .args(["build", "-p", package, "--bin", bin]);
+    match profile {
+        "debug" => {}
+        "release" => {
+            c.arg("--release");
+        }
+        p => {
+            c.args(["--profile", p]);
+        }
+    }
+    let out = c.output().expect("running cargo build");
+    assert!(
+        out.status.success(),
+        "cargo build -p {package} --bin {bin} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let path = dir.join(bin);
+    assert!(path.is_file(), "{} missing after the build", path.display());
+    path
+}
