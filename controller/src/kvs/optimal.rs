@@ -10,14 +10,18 @@
 //!      -tau_max <= M qdd_d(i) + C qd_d(i) + G <= tau_max   (eq 12, M, C, G frozen at kN)
 //! ```
 //!
-//! with `S = diag(I, mu I)`. Formulation: sparse, with the states as the only variables (6N
-//! variables, 3N equalities, 12N inequalities, banded KKT system; qdd_d is the velocity
-//! difference) rather than condensed (3N variables but a dense 6N x 3N constraint block,
-//! measured ~6.6 ms in clarabel for N = 33) or sparse with states and accelerations (9N
-//! variables, 6N equalities: measured the same 3.1-3.4 ms median as this one before the
-//! settings below, so the smaller form is kept). The CSC structure is
-//! built once; each solve only overwrites numeric values (`update_A/q/b`), so clarabel reuses its
-//! symbolic factorisation. The torque row of step j uses the velocity at the start of step j.
+//! with `S = diag(I, mu I)`, plus (`jerk_weight` w > 0, an addition to the paper's cost)
+//! `w sum_i |qdd_d(i) - qdd_d(i - 1)|^2` with qdd_d(-1) the running plan's acceleration at the
+//! start step, so plans neither reverse their acceleration in one step nor jump at a plan
+//! switch (the Fig 12 torque excess came from there). Formulation: sparse, with the states as
+//! the only variables (6N variables, 3N equalities, 12N inequalities, banded KKT system; qdd_d
+//! is the velocity difference) rather than condensed (3N variables but a dense 6N x 3N
+//! constraint block, measured ~6.6 ms in clarabel for N = 33) or sparse with states and
+//! accelerations (9N variables, 6N equalities: measured the same 3.1-3.4 ms median as this one
+//! before the settings below, so the smaller form is kept). The CSC structure is built once
+//! (with the jerk term P is pentadiagonal per axis, else diagonal); each solve only overwrites
+//! numeric values (`update_A/q/b`), so clarabel reuses its symbolic factorisation. The torque
+//! row of step j uses the velocity at the start of step j.
 //!
 //! The 6N velocity-limit rows are dropped when they provably cannot bind (the torque rows bound
 //! the acceleration, hence the velocity reachable within the horizon; see
