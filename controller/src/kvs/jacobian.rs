@@ -235,13 +235,18 @@ impl JacobianKvs {
         if !tgt.initialised {
             return Err(KvsHold::NoTarget);
         }
-        if tgt.stop_approaching {
-            return Err(KvsHold::Blind);
-        }
         let w = self
             .arm
             .wrist_point(q, Coordinates::Motor)
             .map_err(|_| KvsHold::Singular)?;
+        let e = w - tgt.position;
+        // Reported while the law holds too: a blind hold's error grows as the predicted target
+        // moves on, which is what a run's tracking figures must show (a zero would read as
+        // converged).
+        *out_err = e;
+        if tgt.stop_approaching {
+            return Err(KvsHold::Blind);
+        }
         let jm: Matrix3<f64> = self
             .arm
             .wrist_jacobian(q, Coordinates::Motor)
@@ -250,8 +255,6 @@ impl JacobianKvs {
         if (jm.determinant() * self.gear123).abs() < self.cfg.min_det {
             return Err(KvsHold::Singular);
         }
-        let e = w - tgt.position;
-        *out_err = e;
         let mut v = tgt.velocity;
         for a in 0..3 {
             v[a] -= self.cfg.k_kvs[a] * self.cfg.phi[a] * sat(e[a], self.cfg.phi[a]);
@@ -557,6 +560,10 @@ mod tests {
         kvs.step(0.001, &q, &[0.0; 6], &tgt, &mut out);
         assert_eq!(out.hold, KvsHold::Blind);
         assert_eq!(out.q_d, q);
+        // The hold still reports how far the wrist point is from the (predicted) target.
+        let w = kvs.arm.wrist_point(&q, Coordinates::Motor).unwrap();
+        assert!((out.wrist_error - (w - tgt.position)).norm() < 1e-12);
+        assert!(out.wrist_error.norm() > 0.1, "{}", out.wrist_error);
         let bad = JacobianKvsConfig {
             tool_frame: "nope".into(),
             ..JacobianKvsConfig::default()
