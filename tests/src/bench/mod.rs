@@ -391,7 +391,10 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
                 .map_err(|e| anyhow::anyhow!("starting unshare (util-linux): {e}"))?;
             let mut forwarded = false;
             let st = loop {
-                if let Some(st) = child.try_wait()? {
+                // Woken by the child's exit or by a stop signal (then forwarded once).
+                if let Some(st) =
+                    supervise::wait_child_or_stop(&mut child, Duration::from_secs(60))?
+                {
                     break st;
                 }
                 if supervise::stop_requested() && !forwarded {
@@ -403,7 +406,6 @@ pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
                         }
                     }
                 }
-                std::thread::sleep(Duration::from_millis(20));
             };
             if !plan.run_dir.join(supervise::OUTCOME_JSON).is_file() {
                 anyhow::bail!("the bench supervisor ended ({st}) without writing its outcome");
