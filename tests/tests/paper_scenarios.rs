@@ -619,14 +619,14 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
             fallback_steps < 150,
             "{arm_ms} ms: fallback {fallback_steps}"
         );
-        // Tracking converges: measured 0.75-0.88 s, 12.4-13.0 mm RMS (jerk_weight 0: 1.42-1.70 s,
-        // 7.7-12.0 mm; the Jacobian law at phase 0: 0.9 s, 9.3 mm).
+        // Tracking converges: measured 0.62-0.99 s, 8.3-8.8 mm RMS (jerk_weight 0, mu 0.003:
+        // 1.42-1.70 s, 7.7-12.0 mm; the Jacobian law at phase 0: 0.9 s, 9.3 mm).
         let t = f
             .convergence_s
             .unwrap_or_else(|| panic!("{arm_ms} ms: never within 50 mm of the target"));
         assert!(t < 3.0, "{arm_ms} ms: convergence {t} s");
         assert!(f.rms_pos_m < 0.025, "{arm_ms} ms: RMS {} m", f.rms_pos_m);
-        // Torque: measured over the limit on 0.3-0.7 % of steps, worst 7.4-14.3 % (J2/J3, in
+        // Torque: measured over the limit on 0.4-0.7 % of steps, worst 7.4-14.8 % (J2/J3, in
         // the approach), none once tracking (after 2 s). With jerk_weight 0: 10.6-12.7 % of
         // steps, worst 46-56 % (J3), after 2 s 9.0-9.7 %, worst 40-46 %; the split showed plans
         // at their 85 % bound plus eq 13 feedback (16-22 % of the limit) and robust term
@@ -677,8 +677,8 @@ fn fig12_constrained_optimal_keeps_torque_in_limits() {
 /// Fig 12 as shipped, with the controller stalling as it does on this loaded 2-core machine
 /// in real time (`Stalls`: 1 % of cycles start a 2-13 ms stall, ~7 % of the time; the
 /// longer ones outlast the plant's 5 ms command timeout and drop the arm to zero torque).
-/// The law must still converge and track within the scenario bounds. Measured: 0.73-0.91 s,
-/// 12.6-13.0 mm RMS, over the limit on 0.7-0.9 % of steps, worst 16-55 % (the zero-torque
+/// The law must still converge and track within the scenario bounds. Measured: 0.85-0.90 s,
+/// 8.4-8.9 mm RMS, over the limit on 0.8-1.1 % of steps, worst 33-57 % (the zero-torque
 /// gaps leave errors the feedback must close); with jerk_weight 0: 1.58-1.81 s, 9.6-13.1 mm,
 /// 13.3-14.1 %, worst 81-107 %; with eq 13 kd = 10 instead of 20 (and jerk_weight 0): 19-21 mm.
 /// The session-2 setting (25 % reserve, K_rdc 300) is not run here: without stalls it already
