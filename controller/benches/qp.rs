@@ -16,12 +16,15 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::{Matrix3, Vector3};
 
 /// The Fig 12 setting: M-16iB J1-J3 on the motor side (M ~ 1e-3 kg m^2, G up to 0.9 Nm), the
-/// drives' 418.9 rad/s, 4/4/2 Nm with 15 % kept for the feedback terms; every third period the
+/// drives' 418.9 rad/s, 4/4/2 Nm with 15 % kept for the feedback terms, the shipped jerk term; every third period the
 /// plan starts 5 motor rad off the target (torque-limited), the others 0.2 rad off.
 fn fig12_config() -> OptimalKvsConfig {
     OptimalKvsConfig {
         v_max: [418.9; 3],
         tau_reserve: 0.15,
+        // As controller/configs/m16ib_constrained.toml.
+        jerk_weight: 1e-4,
+        mu: 0.0015,
         ..OptimalKvsConfig::default()
     }
 }
@@ -138,7 +141,21 @@ fn distribution(
     );
 }
 
+/// The distributions run under SCHED_FIFO 10 where permitted, as the binary's QP worker does
+/// (one step below its FIFO cycle thread): time-shared, a loaded machine's builds preempt the
+/// solve and the wall-time tail measures them, not the QP. Returns the policy's name.
+fn worker_policy() -> &'static str {
+    let p = libc::sched_param { sched_priority: 10 };
+    // SAFETY: valid sched_param; 0 = this thread.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) } == 0 {
+        "SCHED_FIFO 10"
+    } else {
+        "time-shared (SCHED_FIFO refused)"
+    }
+}
+
 fn bench(c: &mut Criterion) {
+    println!("QP distributions: {}", worker_policy());
     let mut cfg = OptimalKvsConfig::default();
     if let Some(t) = std::env::var("QP_TOL").ok().and_then(|v| v.parse().ok()) {
         cfg.solver_tolerance = t;
@@ -149,6 +166,10 @@ fn bench(c: &mut Criterion) {
     if std::env::var("QP_ONLY").is_ok() {
         std::process::exit(0);
     }
+    // Criterion's own runs stay time-shared, as before.
+    let p = libc::sched_param { sched_priority: 0 };
+    // SAFETY: valid sched_param; 0 = this thread; lowering is always permitted.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &p) };
     let mut qp = OptimalKvsQp::new(cfg.clone()).unwrap();
     let mut plan = QpPlan::default();
     let probs: Vec<QpProblem> = (0..64).map(|k| problem(&cfg, k)).collect();

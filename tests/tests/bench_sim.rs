@@ -325,9 +325,9 @@ fn independent_tracking(log: &Path, threshold: f64) -> (f64, f64, usize) {
 /// The default scenario (Fig 12, constrained optimal KVS) for 4 s with the real controller
 /// and plant: the summary's convergence time and steady RMS equal the ones computed
 /// independently from the log, and meet the Fig 12 scenario test's bounds (converged within
-/// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 1.42-1.70 s,
-/// 7.7-12 mm; 8 s real-time benches: 1.30-1.52 s, 10-13 mm). The torque excess comes from the
-/// RDC demand before the clamp, so the summary shows what the clamped command hides.
+/// 3 s, RMS under 25 mm; measured in lockstep there at eight arming phases: 0.62-0.99 s,
+/// 8.3-8.8 mm; 8 s real-time benches: 0.72-1.00 s, 10.4-12.6 mm). The torque excess comes from
+/// the RDC demand before the clamp, so the summary shows what the clamped command hides.
 #[test]
 fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() {
     let _serial = serial();
@@ -369,10 +369,12 @@ fn default_scenario_summary_agrees_with_the_log_and_the_paper_scenario_bounds() 
         hil_tests::report::metrics::TorqueSource::KvsDemand
     );
     assert_eq!(tq.over_fraction_per_joint.len(), 6);
-    // What the clamped command hides: the demand goes over a limit (the scenario test
-    // measured 10.6-12.7 % of the steps, worst 46-56 %) while the measured torque stays within.
+    // Fig 12: the demand stays near the limits, with small excursions in the approach (the
+    // scenario test: 0.4-0.7 % of steps, worst 7-15 %; real-time benches 0.6-0.7 %, worst
+    // 17-23 %; with stalls up to 57 %), where the Jacobian law at the same gain demands 834 %;
+    // and the measured torque never exceeds a limit (the clamp).
     assert!(
-        tq.commands_over_limit > 0 && tq.worst_excess_percent > 0.0,
+        tq.worst_excess_percent < 100.0 && tq.over_fraction_per_joint.iter().all(|f| *f < 0.05),
         "{tq:?}"
     );
     assert_eq!(tq.measured_worst_excess_percent, Some(0.0));
