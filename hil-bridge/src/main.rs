@@ -71,8 +71,8 @@ struct Args {
     #[arg(long)]
     check: bool,
     /// While a session runs, send each SYNC as soon as the controller's command for it
-    /// arrives (within `SYNC_WINDOW_US` of the period's deadline; the deadline grid follows the
-    /// controller), instead of on the bridge's own grid where a command waits up to a period
+    /// arrives (from as early as keeps every bus under its load ceiling, at most 300 us, to
+    /// 300 us after the period's deadline; the deadline grid follows the controller), instead of on the bridge's own grid where a command waits up to a period
     /// for the next SYNC. Without a command in the window the SYNC goes out at its end.
     #[arg(long)]
     sync_on_command: bool,
@@ -359,7 +359,22 @@ struct CycleOpts {
 }
 
 /// `--sync-on-command`: how far before and after the deadline a command triggers the SYNC [ns].
+/// The early side is further bounded by [`sync_early_ns`].
 const SYNC_WINDOW_NS: u64 = 300_000;
+
+/// How early a SYNC on command may go [ns]. An early SYNC shortens that period, and a bus
+/// carries the configuration's worst-case bits per period in less time: at `worst_load` of the
+/// nominal period, the period may shrink to `worst_load / ceiling` of it before the bus runs
+/// above the ceiling the configuration was accepted under (measured before this bound: mean
+/// 75.8 %, max 85.4 % over a 10 s run at 74.7 % worst case and 80 % ceiling).
+fn sync_early_ns(period_ns: u64, worst_load: f64, ceiling: f64) -> u64 {
+    let slack = if worst_load > 0.0 && ceiling > 0.0 {
+        (1.0 - worst_load / ceiling).clamp(0.0, 1.0)
+    } else {
+        1.0
+    };
+    ((period_ns as f64 * slack) as u64).min(SYNC_WINDOW_NS)
+}
 
 /// Microsecond histogram up to 20 ms, preallocated.
 struct Hist {
@@ -777,6 +792,11 @@ fn cycle_thread(
     }
     let nb = buses.len();
     let period_ns = bridge.config().cycle_us as u64 * 1000;
+    let worst_load = bridge
+        .worst_case_loads()
+        .map(|(_, l)| l)
+        .fold(0.0, f64::max);
+    let early_ns = sync_early_ns(period_ns, worst_load, bridge.config().busload_ceiling);
     let margin_ns = 50_000u64.min(period_ns / 4);
     let can_fds: Vec<RawFd> = buses.iter().map(|b| b.raw_fd()).collect();
     let mut can_poll = Poller::from_fds(&can_fds);
@@ -869,9 +889,10 @@ fn cycle_thread(
         // A command already taken in this period (`--sync-on-command`): SYNC at once.
         let mut on_command = false;
         if opts.sync_on_command && bridge.session_id() != 0 && stopping.is_none() {
-            // Wait for this period's command from `SYNC_WINDOW_NS` before the deadline to as
-            // long after it; each datagram costs a ppoll, a clock read and a recvmmsg.
-            clock::sleep_until_ns(deadline.saturating_sub(SYNC_WINDOW_NS));
+            // Wait for this period's command from `early_ns` before the deadline to
+            // `SYNC_WINDOW_NS` after it; each datagram costs a ppoll, a clock read and a
+            // recvmmsg.
+            clock::sleep_until_ns(deadline.saturating_sub(early_ns));
             let end = deadline + SYNC_WINDOW_NS;
             t = clock::now_ns();
             while t < end {
@@ -983,6 +1004,20 @@ fn cycle_thread(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_early_sync_never_takes_a_bus_over_its_ceiling() {
+        // The shipped two-bus layout: 74.7 % worst case at 1 ms, ceiling 80 %: 66 us early.
+        let e = sync_early_ns(1_000_000, 0.747, 0.8);
+        assert_eq!(e, 66_250);
+        // The load over the shortest period that allows stays at the ceiling.
+        let shortest = (1_000_000 - e) as f64;
+        assert!((0.747 * 1e6 / shortest - 0.8).abs() < 1e-6);
+        // A light bus gets the whole window; a bus at its ceiling none.
+        assert_eq!(sync_early_ns(1_000_000, 0.2, 0.8), SYNC_WINDOW_NS);
+        assert_eq!(sync_early_ns(1_000_000, 0.8, 0.8), 0);
+        assert_eq!(sync_early_ns(1_000_000, 0.9, 0.8), 0);
+    }
 
     #[test]
     fn candump_chunks_rotate_and_every_line_reaches_the_file() {

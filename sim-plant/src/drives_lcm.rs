@@ -32,6 +32,8 @@ pub struct CellPublisher {
     /// The truth goes out every `truth_every`-th call (0 and 1: every call, as sim-plant).
     truth_every: u32,
     calls: u64,
+    /// Added to every published time [us]: the host clock minus the simulation's clock.
+    clock_offset_us: i64,
     /// Messages published so far (camera, truth).
     pub published: (u64, u64),
 }
@@ -45,11 +47,23 @@ impl CellPublisher {
         }
     }
 
+    /// Stamps what is published from now on in the host clock: `host_now_us` is the host's
+    /// CLOCK_MONOTONIC [us] at the simulation's current instant. In the hil topology the bridge
+    /// stamps joint status with that clock, so the report can match the target truth against
+    /// the controller's estimates, and a camera capture time means the same instant to both.
+    /// Without a call the simulation's own time is published (as sim-plant does).
+    pub fn set_host_clock(&mut self, host_now_us: u64, sim: &Simulation) {
+        self.clock_offset_us = host_now_us as i64 - sim.now_us();
+    }
+
     /// Publishes the camera measurements due by the simulation's time now and the target truth
     /// of the state now (call once per simulation step).
     pub fn publish(&mut self, sim: &mut Simulation, lcm: &mut Lcm) -> lcm::Result<()> {
+        let off = self.clock_offset_us;
         while let Some(m) = sim.poll_camera() {
             edge::fill_camera(&mut self.camera, &m);
+            self.camera.capture_utime += off;
+            self.camera.publish_utime += off;
             lcm.publish(channels::HIL_CAMERA, &self.camera)?;
             self.published.0 += 1;
         }
@@ -58,6 +72,7 @@ impl CellPublisher {
             return Ok(());
         }
         edge::fill_truth(&mut self.truth, sim, self.truth_seq);
+        self.truth.utime += off;
         self.truth_seq += 1;
         lcm.publish(channels::HIL_TARGET_TRUTH, &self.truth)?;
         self.published.1 += 1;
@@ -130,6 +145,46 @@ mod tests {
         );
         let s = Scenario::load(std::path::Path::new(path)).expect("scenario");
         Simulation::from_scenario(&s).expect("simulation")
+    }
+
+    #[test]
+    fn host_clock_stamps_truth_and_camera_in_the_bridges_time() {
+        let mut sim = sim();
+        let mut lcm = Lcm::memq().unwrap();
+        let cams: Arc<Mutex<Vec<CameraMeasurement>>> = Arc::default();
+        let truths: Arc<Mutex<Vec<TargetTruth>>> = Arc::default();
+        let (c2, t2) = (cams.clone(), truths.clone());
+        lcm.subscribe(channels::HIL_CAMERA, move |_, m: CameraMeasurement| {
+            c2.lock().unwrap().push(m)
+        })
+        .unwrap();
+        lcm.subscribe(channels::HIL_TARGET_TRUTH, move |_, m: TargetTruth| {
+            t2.lock().unwrap().push(m)
+        })
+        .unwrap();
+        let mut p = CellPublisher::new(1);
+        let n = sim.plant().nv();
+        // The host clock runs 5 s ahead of the simulation, and after step 100 a 40 ms stall
+        // (a grid restart) moves it 40 ms further.
+        let mut host_us = 5_000_000u64;
+        for k in 0..200 {
+            sim.step_with_torque(&vec![0.0; n]).unwrap();
+            host_us += if k == 100 { 41_000 } else { 1_000 };
+            p.set_host_clock(host_us, &sim);
+            p.publish(&mut sim, &mut lcm).unwrap();
+            while lcm.handle_timeout(std::time::Duration::ZERO).unwrap() {}
+        }
+        let truths = truths.lock().unwrap();
+        assert_eq!(truths[0].utime, 5_001_000);
+        assert_eq!(truths[199].utime, 5_240_000);
+        let cams = cams.lock().unwrap();
+        assert!(!cams.is_empty());
+        // Each camera message is stamped when it is published; its capture time keeps the
+        // latency it had in simulated time.
+        for c in cams.iter() {
+            assert!(c.publish_utime > 5_000_000, "{c:?}");
+            assert!((c.publish_utime - c.capture_utime) < 40_000, "{c:?}");
+        }
     }
 
     #[test]

@@ -470,6 +470,8 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                 for j in &mut joints {
                     feed(j, sim.plant());
                 }
+                // This step's slot on the host clock (the bridge stamps joint status with it).
+                publisher.set_host_clock(next_step.add_micros(STEP_US).as_micros(), &sim);
                 if let Some(l) = &mut lcm_out
                     && let Err(e) = publisher.publish(&mut sim, l)
                 {
