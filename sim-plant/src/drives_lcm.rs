@@ -147,12 +147,13 @@ mod tests {
         Simulation::from_scenario(&s).expect("simulation")
     }
 
-    #[test]
-    fn host_clock_stamps_truth_and_camera_in_the_bridges_time() {
-        let mut sim = sim();
+    type Recorded<T> = Arc<Mutex<Vec<T>>>;
+
+    /// A memq:// handle that records every camera and truth message published on it.
+    fn recording_lcm() -> (Lcm, Recorded<CameraMeasurement>, Recorded<TargetTruth>) {
         let mut lcm = Lcm::memq().unwrap();
-        let cams: Arc<Mutex<Vec<CameraMeasurement>>> = Arc::default();
-        let truths: Arc<Mutex<Vec<TargetTruth>>> = Arc::default();
+        let cams: Recorded<CameraMeasurement> = Arc::default();
+        let truths: Recorded<TargetTruth> = Arc::default();
         let (c2, t2) = (cams.clone(), truths.clone());
         lcm.subscribe(channels::HIL_CAMERA, move |_, m: CameraMeasurement| {
             c2.lock().unwrap().push(m)
@@ -162,6 +163,13 @@ mod tests {
             t2.lock().unwrap().push(m)
         })
         .unwrap();
+        (lcm, cams, truths)
+    }
+
+    #[test]
+    fn host_clock_stamps_truth_and_camera_in_the_bridges_time() {
+        let mut sim = sim();
+        let (mut lcm, cams, truths) = recording_lcm();
         let mut p = CellPublisher::new(1);
         let n = sim.plant().nv();
         // The host clock runs 5 s ahead of the simulation, and after step 100 a 40 ms stall
@@ -190,18 +198,7 @@ mod tests {
     #[test]
     fn camera_and_truth_follow_the_drives_steps() {
         let mut sim = sim();
-        let mut lcm = Lcm::memq().unwrap();
-        let cams: Arc<Mutex<Vec<CameraMeasurement>>> = Arc::default();
-        let truths: Arc<Mutex<Vec<TargetTruth>>> = Arc::default();
-        let (c2, t2) = (cams.clone(), truths.clone());
-        lcm.subscribe(channels::HIL_CAMERA, move |_, m: CameraMeasurement| {
-            c2.lock().unwrap().push(m)
-        })
-        .unwrap();
-        lcm.subscribe(channels::HIL_TARGET_TRUTH, move |_, m: TargetTruth| {
-            t2.lock().unwrap().push(m)
-        })
-        .unwrap();
+        let (mut lcm, cams, truths) = recording_lcm();
         let mut p = CellPublisher::new(1);
         let n = sim.plant().nv();
         for _ in 0..200 {

@@ -266,6 +266,29 @@ mod tests {
         assert!(cfg.controller.threaded_qp);
     }
 
+    /// An M-16iB joint status of session 1, every drive enabled, off the wrist singularity.
+    fn armed_m16ib_status() -> JointStatus {
+        JointStatus {
+            session_id: 1,
+            num_joints: 6,
+            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
+            qd_motor: vec![0.0; 6],
+            tau_measured: vec![0.0; 6],
+            tau_commanded: vec![0.0; 6],
+            drive_state: vec![JointStatus::ENABLED; 6],
+            fault_code: vec![0; 6],
+            ..Default::default()
+        }
+    }
+
+    /// A node on a memq:// handle with the shipped config `rel` (relative to the crate).
+    fn memq_node(rel: &str) -> (lcm::Lcm, ControllerNode) {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(rel);
+        let mut lcm = lcm::Lcm::memq().unwrap();
+        let node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
+        (lcm, node)
+    }
+
     /// Each status window reports its own compute-time percentiles, consistent with its max.
     #[test]
     fn status_carries_window_compute_percentiles() {
@@ -280,17 +303,7 @@ mod tests {
         )
         .unwrap();
         let mut node = ControllerNode::new(&mut lcm, cfg, None).unwrap();
-        let st = JointStatus {
-            session_id: 1,
-            num_joints: 6,
-            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
-            ..Default::default()
-        };
+        let st = armed_m16ib_status();
         for k in 0..300 {
             let s = JointStatus {
                 seq: k,
@@ -383,20 +396,8 @@ mod tests {
     /// period is left out of the status age; a status that stays away is still stale.
     #[test]
     fn own_stall_does_not_make_the_status_stale() {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
-        let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
-        let st = JointStatus {
-            session_id: 1,
-            num_joints: 6,
-            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
-            ..Default::default()
-        };
+        let (mut lcm, mut node) = memq_node("configs/m16ib_jacobian.toml");
+        let st = armed_m16ib_status();
         lcm.publish(channels::HIL_JOINT_STATUS, &st).unwrap();
         node.realtime_cycle(&mut lcm, 0).unwrap();
         // Woke 34 ms late (stale bound 5 ms): the status is 35 ms old, 1 ms of it awake.
@@ -414,20 +415,8 @@ mod tests {
     /// A PSD frame carries no range: the 6-DOF law drops it, counts it, and keeps running.
     #[test]
     fn psd_frames_are_dropped_by_the_6dof_law() {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_jacobian.toml");
-        let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
-        let st = JointStatus {
-            session_id: 1,
-            num_joints: 6,
-            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
-            ..Default::default()
-        };
+        let (mut lcm, mut node) = memq_node("configs/m16ib_jacobian.toml");
+        let st = armed_m16ib_status();
         for k in 0..100 {
             let s = JointStatus {
                 seq: k,
