@@ -146,6 +146,18 @@ impl Probe {
         }
         armed
     }
+    /// After a trip: FAULT_RESET, let the bridge take it, then [`arm`](Self::arm) again. The
+    /// new session, or `None` (printed) when the drives did not reach Operation Enabled.
+    fn rearm(&mut self) -> Option<i64> {
+        self.operator(OperatorCommand::FAULT_RESET);
+        std::thread::sleep(Duration::from_millis(50));
+        self.drain(|_, _| {});
+        let s = self.arm(Duration::from_secs(3));
+        if s.is_none() {
+            println!("rearm failed");
+        }
+        s
+    }
     fn operator(&mut self, command: i8) {
         let m = OperatorCommand {
             utime: 0,
@@ -346,12 +358,8 @@ fn main() {
         if stall_trip {
             // Start over in a fresh session so the fault is measured from an armed state.
             early_trips += 1;
-            p.operator(OperatorCommand::FAULT_RESET);
-            std::thread::sleep(Duration::from_millis(50));
-            p.drain(|_, _| {});
-            match p.arm(Duration::from_secs(3)) {
-                Some(s) => session = s,
-                None => println!("rearm failed"),
+            if let Some(s) = p.rearm() {
+                session = s;
             }
             log.clear();
             tripped_at = None;
@@ -374,12 +382,8 @@ fn main() {
     if a.then == "watchdog" && p.last.as_ref().is_some_and(|s| s.session_id != session) {
         // A guest stall tripped the session during the hold (the bridge's stats show it):
         // measure the watchdog in a fresh one, after FAULT_RESET and ARM.
-        p.operator(OperatorCommand::FAULT_RESET);
-        std::thread::sleep(Duration::from_millis(50));
-        p.drain(|_, _| {});
-        match p.arm(Duration::from_secs(3)) {
-            Some(s) => session = s,
-            None => println!("rearm failed"),
+        if let Some(s) = p.rearm() {
+            session = s;
         }
         println!("rearmed session={session}");
     }

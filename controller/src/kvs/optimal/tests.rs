@@ -374,11 +374,7 @@ fn run_kvs(mut kvs: OptimalKvs, steps: i64, wait_for_worker: bool) -> (f64, Opti
         q = out.q_d;
         qd = out.qd_d;
         if wait_for_worker && new_period {
-            let mut spins = 0;
-            while kvs.plan_pending() && !kvs.plan_ready() && spins < 50_000 {
-                std::thread::sleep(std::time::Duration::from_micros(100));
-                spins += 1;
-            }
+            wait_for_worker_plan(&kvs, true);
         }
     }
     ((q - target(steps - 1)).norm(), kvs)
@@ -476,11 +472,7 @@ fn dropping_with_an_uncollected_plan_does_not_hang() {
             &mut out,
         );
     }
-    let mut spins = 0;
-    while !kvs.plan_ready() && spins < 50_000 {
-        std::thread::sleep(std::time::Duration::from_micros(100));
-        spins += 1;
-    }
+    wait_for_worker_plan(&kvs, false);
     drop(kvs);
 }
 
@@ -657,4 +649,16 @@ fn a_lean_plan_over_v_max_is_solved_again_with_the_velocity_rows() {
         plan.iterations,
         lean.iterations
     );
+}
+
+/// Waits (at most 5 s) until the worker's plan is ready; with `only_if_pending`, returns at
+/// once when no plan was requested. The worker has no completion signal for tests to block on.
+fn wait_for_worker_plan(kvs: &OptimalKvs, only_if_pending: bool) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while (!only_if_pending || kvs.plan_pending())
+        && !kvs.plan_ready()
+        && std::time::Instant::now() < deadline
+    {
+        std::thread::sleep(std::time::Duration::from_micros(100));
+    }
 }
