@@ -224,12 +224,20 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
             // Priorities as in the hil-bridge vcan tests: the drives (the plant) above the
             // bridge above the controller, all above the time-shared recorder.
             // Every LCM message costs each receiving process ~5 syscalls in the guest (~40 us):
-            // the estimate and reference go out at 250 Hz, the truth at 100 Hz. Camera capture
-            // times need no restamping: virtual-drives stamps them in the host clock the
-            // bridge stamps joint status with.
-            controller
-                .args
-                .extend(["--rt-priority", "50", "--publish-every", "4"].map(String::from));
+            // the estimate and reference go out at 250 Hz, the truth at 100 Hz. The bridge
+            // stamps joint status in host time, virtual-drives its camera in simulated time:
+            // the controller places frames by arrival minus their own latency.
+            controller.args.extend(
+                [
+                    "--rt-priority",
+                    "50",
+                    "--publish-every",
+                    "4",
+                    "--camera-time",
+                    "arrival",
+                ]
+                .map(String::from),
+            );
             (
                 vec![
                     ProcSpec {

@@ -29,9 +29,9 @@ pub enum CameraTime {
     #[default]
     Capture,
     /// Arrival minus the frame's own latency (publish - capture): for a camera whose clock
-    /// is not the joint status's (a real camera not synchronised to the drive host; both the
-    /// sim and the hil topology stamp in one clock). Off by the transport delay (~0.1 ms in
-    /// the UML guest) against a 33 ms latency.
+    /// is not the joint status's, as over hil, where the bridge stamps host time and
+    /// virtual-drives' camera the simulated time (which falls behind at every missed SYNC).
+    /// Off by the transport delay (~0.1 ms in the guest) against a 33 ms latency.
     Arrival,
 }
 
