@@ -434,9 +434,8 @@ struct Stats {
     publish_errors: u64,
     /// (lines, lost, bytes) of the candump log.
     candump: Option<(u64, u64, u64)>,
-    /// The core's zero-torque cycles of a stale command stream, and its safety stops.
-    watchdog_cycles: u64,
-    safety_stops: u64,
+    /// The core's counters at exit (refused and clamped commands, watchdog, safety stops).
+    core: hil_bridge::bridge::Counters,
     /// Command to feedback [us]: from reading a joint command off the socket to publishing
     /// the first fresh joint status whose SYNC carried it (one sample per command that a
     /// SYNC carried).
@@ -516,7 +515,19 @@ impl std::fmt::Display for Stats {
         writeln!(
             f,
             "safety_counts     watchdog_zero_torque_cycles {} safety_stops {}",
-            self.watchdog_cycles, self.safety_stops
+            self.core.watchdog_cycles, self.core.safety_stops
+        )?;
+        let c = &self.core;
+        writeln!(
+            f,
+            "commands          accepted {} clamped {} refused: wrong_session {} stale_seq {} \
+             wrong_length {} non_finite {}",
+            c.commands_accepted,
+            c.clamped,
+            c.wrong_session,
+            c.stale_seq,
+            c.wrong_length,
+            c.non_finite
         )?;
         if let Some((lines, lost, bytes)) = self.candump {
             writeln!(
@@ -996,8 +1007,7 @@ fn cycle_thread(
     if let Some(d) = io.dump.take() {
         c.stats.candump = Some(d.finish()?);
     }
-    c.stats.watchdog_cycles = bridge.counters().watchdog_cycles;
-    c.stats.safety_stops = bridge.counters().safety_stops;
+    c.stats.core = bridge.counters();
     Ok(c.stats)
 }
 
