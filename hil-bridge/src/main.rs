@@ -520,8 +520,8 @@ impl std::fmt::Display for Stats {
         let c = &self.core;
         writeln!(
             f,
-            "commands          accepted {} clamped {} refused: wrong_session {} stale_seq {} \
-             wrong_length {} non_finite {}",
+            "commands          accepted={} clamped={} refused: wrong_session={} stale_seq={} \
+             wrong_length={} non_finite={}",
             c.commands_accepted,
             c.clamped,
             c.wrong_session,
