@@ -5,7 +5,8 @@
 //! plant side is two calls: [`VirtualDrive::set_feedback`] (encoder position, velocity, measured
 //! torque) and [`VirtualDrive::applied_torque_permille`] (the torque the power stage applies,
 //! zero unless Operation Enabled in mode 10, clamped by 0x6072). Fault injection hooks make it
-//! drop, delay or corrupt frames, fall silent like a bus-off node, or raise a fault.
+//! drop, delay or corrupt frames, drop only TPDOs or only heartbeats, fall silent like a bus-off
+//! node, or raise a fault.
 //!
 //! A SYNC with the CiA 301 counter byte puts the counter modulo 4 in the manufacturer-specific
 //! statusword bits 14-15 of the TPDO it triggers, so the master can tell which SYNC a TPDO
@@ -139,6 +140,8 @@ struct Injection {
     drop_rx: u32,
     delay_tx_us: u64,
     silent: bool,
+    drop_tpdo: u32,
+    heartbeat_muted: bool,
     corrupt_tx: u32,
     corruption: Option<Corruption>,
 }
@@ -428,6 +431,15 @@ impl VirtualDrive {
     pub fn set_silent(&mut self, silent: bool) {
         self.inj.silent = silent;
     }
+    /// Drops the next `n` TPDOs only (`u32::MAX`: for good), heartbeats and SDO still go out:
+    /// a drive whose PDO path is dead while its heartbeat says it is fine.
+    pub fn inject_drop_tpdo(&mut self, n: u32) {
+        self.inj.drop_tpdo = n;
+    }
+    /// Stops (or resumes) the heartbeat producer only; PDOs, SDO and EMCY still go out.
+    pub fn set_heartbeat_muted(&mut self, muted: bool) {
+        self.inj.heartbeat_muted = muted;
+    }
     /// Corrupts the next `n` frames the drive sends.
     pub fn inject_corrupt_tx(&mut self, n: u32, how: Corruption) {
         self.inj.corrupt_tx = n;
@@ -518,7 +530,11 @@ impl VirtualDrive {
         if let Some(t) = self.next_heartbeat
             && now >= t
         {
-            self.send_heartbeat(now);
+            if self.inj.heartbeat_muted {
+                self.stats.tx_injected_drops += 1;
+            } else {
+                self.send_heartbeat(now);
+            }
             let period = self.od.get(self.s.heartbeat) as u64 * 1000;
             // Stay on the period grid; if far behind (a stalled caller), restart from now.
             let next = t.add_micros(period);
@@ -761,7 +777,12 @@ impl VirtualDrive {
             if self.tpdo_sync_count >= self.od.get(self.s.tpdo_type).max(1) as u32 {
                 self.tpdo_sync_count = 0;
                 let f = self.build_tpdo((cob & 0x7FF) as u16);
-                self.send(now, f);
+                if self.inj.drop_tpdo > 0 {
+                    self.inj.drop_tpdo = self.inj.drop_tpdo.saturating_sub(1);
+                    self.stats.tx_injected_drops += 1;
+                } else {
+                    self.send(now, f);
+                }
             }
         }
     }

@@ -11,8 +11,9 @@
 //! reports Operation Enabled. With [`MasterConfig::sync_counter`] the SYNC carries a counter
 //! that the drives echo in the statusword, so a late answer to an older SYNC is stale.
 //!
-//! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat or an unexpected NMT state
-//! (or an error frame) quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
+//! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat, lost feedback
+//! ([`MasterConfig::feedback_loss_cycles`] cycles in a row without a fresh TPDO), an unexpected
+//! NMT state (or an error frame) quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
 //! calls [`DriveMaster::fault_reset`] (if a drive is in Fault) and [`DriveMaster::arm`] again.
 
 use crate::Frame;
@@ -63,10 +64,23 @@ pub struct MasterConfig {
     /// that echo the counter ([`crate::drive::VirtualDrive`] does); `None` (the default):
     /// an empty SYNC, and any TPDO after a SYNC is its answer.
     pub sync_counter: Option<u8>,
+    /// PDO watchdog: a drive is lost when this many cycles in a row end without its fresh
+    /// TPDO (a drive that keeps its heartbeat but no longer answers SYNC, or a dead one long
+    /// before its heartbeat times out). Counted only while the drive is Operational and after
+    /// its first TPDO, so boot does not trip it; a late (or, with `sync_counter`, stale) answer
+    /// is a miss, a fresh one restarts the count. 0 = off, the default of [`MasterConfig::new`]
+    /// (for test programs that provoke the other causes one by one, e.g. heartbeat loss of a
+    /// silent drive); the bridge turns it on by default ([`DEFAULT_FEEDBACK_LOSS_CYCLES`]).
+    pub feedback_loss_cycles: u32,
 }
 
+/// Consecutive cycles without fresh feedback that the bridge treats as a lost drive by
+/// default: 10 ms at 1 kHz, so a drive that answers late once or twice does not trip.
+pub const DEFAULT_FEEDBACK_LOSS_CYCLES: u32 = 10;
+
 impl MasterConfig {
-    /// 1 kHz, heartbeat 100 ms with a 250 ms timeout, 1 s boot and 50 ms SDO timeouts.
+    /// 1 kHz, heartbeat 100 ms with a 250 ms timeout, 1 s boot and 50 ms SDO timeouts, no
+    /// feedback-loss watchdog.
     pub fn new(drives: Vec<DriveSetup>) -> Self {
         MasterConfig {
             drives,
@@ -77,6 +91,7 @@ impl MasterConfig {
             sdo_timeout_us: 50_000,
             fd: None,
             sync_counter: None,
+            feedback_loss_cycles: 0,
         }
     }
 }
@@ -135,6 +150,8 @@ pub enum StopCause {
     DriveFault,
     Emergency(u16),
     HeartbeatLost,
+    /// [`MasterConfig::feedback_loss_cycles`] cycles in a row without a fresh TPDO.
+    FeedbackLost,
     UnexpectedNmtState(NmtState),
     /// The caller asked for it ([`DriveMaster::quick_stop`]).
     Commanded,
@@ -197,6 +214,15 @@ pub enum MasterEvent {
     HeartbeatRestored {
         node: NodeId,
     },
+    /// [`MasterConfig::feedback_loss_cycles`] cycles in a row ended without a fresh TPDO from
+    /// this drive (a [`MasterEvent::SafetyStop`] follows).
+    FeedbackLost {
+        node: NodeId,
+    },
+    /// A fresh TPDO arrived again after [`MasterEvent::FeedbackLost`] (nothing re-arms).
+    FeedbackRestored {
+        node: NodeId,
+    },
     /// The safety latch tripped: every drive gets quick stop, arming is cleared.
     SafetyStop {
         node: Option<NodeId>,
@@ -209,6 +235,8 @@ pub enum MasterEvent {
 pub struct DriveErrors {
     pub emergencies: u32,
     pub heartbeat_losses: u32,
+    /// Times the feedback-loss watchdog tripped on this drive.
+    pub feedback_losses: u32,
     /// Cycles that ended without a TPDO from this drive (answering that cycle's SYNC, when
     /// [`MasterConfig::sync_counter`] is on).
     pub missed_feedback: u64,
@@ -231,6 +259,8 @@ pub enum ArmError {
     Faulted(u8),
     #[error("node {0} has no heartbeat")]
     HeartbeatLost(u8),
+    #[error("node {0} sends no feedback (no fresh TPDO since its feedback was lost)")]
+    FeedbackLost(u8),
 }
 
 /// A refused torque command (the drive then gets zero torque).
@@ -268,6 +298,11 @@ struct DriveCtx {
     last_hb: Option<Instant>,
     hb_lost: bool,
     fresh: bool,
+    /// A TPDO arrived since the last start (the feedback-loss watchdog runs from then on).
+    seen_tpdo: bool,
+    /// Cycles in a row that ended without a fresh TPDO.
+    missed_run: u32,
+    fb_lost: bool,
     permille: i16,
     fault_reset: bool,
     errors: DriveErrors,
@@ -288,6 +323,8 @@ pub struct DriveMaster {
     quick_stop: bool,
     cycles: u64,
     last_cycle: Instant,
+    /// A SYNC went out whose cycle [`DriveMaster::close_cycle`] has not counted yet.
+    cycle_open: bool,
     /// Counter of the last SYNC sent (0: none yet, or no counter).
     sync_counter: u8,
     /// `now` of the last four SYNCs, by counter modulo 4.
@@ -426,6 +463,9 @@ impl DriveMaster {
                 last_hb: None,
                 hb_lost: false,
                 fresh: false,
+                seen_tpdo: false,
+                missed_run: 0,
+                fb_lost: false,
                 permille: 0,
                 fault_reset: false,
                 errors: DriveErrors::default(),
@@ -441,6 +481,7 @@ impl DriveMaster {
             quick_stop: false,
             cycles: 0,
             last_cycle: Instant::ZERO,
+            cycle_open: false,
             sync_counter: 0,
             sync_times: [Instant::ZERO; 4],
             tx: VecDeque::with_capacity(4 * n + 16),
@@ -463,6 +504,10 @@ impl DriveMaster {
             d.state = None;
             d.last_hb = None;
             d.hb_lost = false;
+            d.fresh = false;
+            d.seen_tpdo = false;
+            d.missed_run = 0;
+            d.fb_lost = false;
             d.step = 0;
             let node = d.setup.node.get();
             self.push_tx(
@@ -474,6 +519,7 @@ impl DriveMaster {
             );
         }
         self.boot_deadline = Some(now.add_micros(self.cfg.boot_timeout_us));
+        self.cycle_open = false;
     }
 
     /// Walks every drive to Operation Enabled over the next cycles. Refused unless every drive
@@ -486,6 +532,9 @@ impl DriveMaster {
             }
             if d.hb_lost {
                 return Err(ArmError::HeartbeatLost(node));
+            }
+            if d.fb_lost {
+                return Err(ArmError::FeedbackLost(node));
             }
             if matches!(d.state, Some(State::Fault | State::FaultReactionActive)) {
                 return Err(ArmError::Faulted(node));
@@ -540,8 +589,45 @@ impl DriveMaster {
         }
     }
 
-    /// One control cycle: an RPDO1 per operational drive, then SYNC.
+    /// Ends the cycle of the last SYNC: counts each operational drive that did not answer it
+    /// ([`DriveErrors::missed_feedback`]) and runs the feedback-loss watchdog, which may trip
+    /// the latch. [`cycle`](Self::cycle) calls it first; a caller with several buses calls it
+    /// on every bus before any bus's `cycle`, so a trip on one bus reaches the RPDOs of all
+    /// buses in the same cycle. A second call before the next SYNC does nothing.
+    pub fn close_cycle(&mut self) {
+        if !self.cycle_open {
+            return;
+        }
+        self.cycle_open = false;
+        let limit = self.cfg.feedback_loss_cycles;
+        for i in 0..self.drives.len() {
+            let d = &mut self.drives[i];
+            if d.phase != Phase::Operational {
+                continue;
+            }
+            if d.fresh {
+                d.fresh = false;
+                continue;
+            }
+            d.errors.missed_feedback += 1;
+            if !d.seen_tpdo {
+                continue;
+            }
+            d.missed_run = d.missed_run.saturating_add(1);
+            if limit > 0 && d.missed_run >= limit && !d.fb_lost {
+                d.fb_lost = true;
+                d.errors.feedback_losses += 1;
+                let node = d.setup.node;
+                self.push_event(MasterEvent::FeedbackLost { node });
+                self.trip(Some(node), StopCause::FeedbackLost);
+            }
+        }
+    }
+
+    /// One control cycle: [`close_cycle`](Self::close_cycle), then an RPDO1 per operational
+    /// drive, then SYNC.
     pub fn cycle(&mut self, now: Instant) {
+        self.close_cycle();
         let mut any = false;
         for i in 0..self.drives.len() {
             let d = &mut self.drives[i];
@@ -549,9 +635,6 @@ impl DriveMaster {
                 continue;
             }
             any = true;
-            if self.cycles > 0 && !d.fresh {
-                d.errors.missed_feedback += 1;
-            }
             d.fresh = false;
             let state = d.state;
             let controlword = if d.fault_reset {
@@ -585,6 +668,7 @@ impl DriveMaster {
             self.push_tx(Sync { counter }.encode());
             self.cycles += 1;
             self.last_cycle = now;
+            self.cycle_open = true;
         }
     }
 
@@ -906,6 +990,7 @@ impl DriveMaster {
             d.phase = Phase::Operational;
             // Heartbeat supervision starts now; the first one is due a producer time later.
             d.last_hb = Some(now);
+            d.fresh = false;
             let target = d.setup.node.get();
             self.push_tx(
                 Nmt {
@@ -916,6 +1001,7 @@ impl DriveMaster {
             );
         }
         self.cycles = 0;
+        self.cycle_open = false;
         self.push_event(MasterEvent::AllOperational);
     }
 
@@ -943,13 +1029,17 @@ impl DriveMaster {
             }
             None => (None, false, self.last_cycle),
         };
+        let node = d.setup.node;
+        d.seen_tpdo = true;
+        let mut restored = false;
         if stale {
             d.errors.stale_feedback += 1;
         } else {
             d.fresh = true;
+            d.missed_run = 0;
+            restored = std::mem::replace(&mut d.fb_lost, false);
         }
         let state = State::from_statusword(t.statusword);
-        let node = d.setup.node;
         let from = d.state;
         d.state = state;
         let fb = Feedback {
@@ -968,6 +1058,9 @@ impl DriveMaster {
             sync_echo,
             stale,
         };
+        if restored {
+            self.push_event(MasterEvent::FeedbackRestored { node });
+        }
         if from != state {
             self.push_event(MasterEvent::StateChanged {
                 node,

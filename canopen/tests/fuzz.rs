@@ -249,7 +249,8 @@ proptest! {
     #[test]
     fn master_and_drives_survive_arbitrary_sequences(ops in prop::collection::vec(arb_op(), 1..120)) {
         use canopen::bus::CanBus;
-        let mut sim = Sim::new(3);
+        // The feedback-loss watchdog on at its most sensitive useful setting, so trips happen.
+        let mut sim = Sim::with(3, |m| m.feedback_loss_cycles = 3, |_| {});
         sim.boot();
         let mut raw = sim.bus.attach();
         for op in ops {

@@ -7,8 +7,9 @@
 //! every joint's TPDO for that cycle's SYNC is in) and [`Bridge::poll_bridge_status`] (every
 //! `status_period_ms`). `now` is always an argument; nothing here reads a clock or a socket.
 //!
-//! Safety, on top of each bus master's own latch (drive fault, EMCY, heartbeat loss, error
-//! frames quick-stop that bus): a stop on any bus quick-stops every bus; a command older than
+//! Safety, on top of each bus master's own latch (drive fault, EMCY, heartbeat loss, feedback
+//! loss after `feedback_loss_cycles` cycles in a row without a drive's TPDO, error frames
+//! quick-stop that bus): a stop on any bus quick-stops every bus, in the same cycle; a command older than
 //! `watchdog_us` gives zero torque and one older than `watchdog_quick_stop_us` a quick stop;
 //! commands must carry the session id issued at ARM and a rising seq. Every stop latches: only
 //! FAULT_RESET then ARM (a new session) gives torque again.
@@ -84,7 +85,7 @@ pub enum Trip {
     Operator,
     /// No accepted command for `timeouts.watchdog_quick_stop_us`.
     Watchdog,
-    /// A bus master's latch (fault, EMCY, heartbeat, error frame) on `bus`.
+    /// A bus master's latch (fault, EMCY, heartbeat, feedback loss, error frame) on `bus`.
     Drive {
         bus: usize,
         node: Option<NodeId>,
@@ -373,6 +374,7 @@ impl Bridge {
             mc.boot_timeout_us = t.boot_timeout_ms as u64 * 1000;
             mc.sdo_timeout_us = t.sdo_timeout_ms as u64 * 1000;
             mc.fd = bc.fd.map(|f| f.brs);
+            mc.feedback_loss_cycles = t.feedback_loss_cycles;
             let master = DriveMaster::new(mc).map_err(|e| ConfigError::BusLoad {
                 bus: bc.name.clone(),
                 why: e.to_string(),
@@ -615,12 +617,18 @@ impl Bridge {
             .min()
     }
 
-    /// One control cycle: watchdog, then RPDOs and SYNC on every bus.
+    /// One control cycle: the last cycle closed on every bus (feedback loss), the command
+    /// watchdog, then RPDOs and SYNC on every bus.
     pub fn cycle(&mut self, now: Instant) {
         if self.status_pending {
             // Some TPDO of the last cycle never came: publish what we have.
             self.finish_status();
         }
+        // Every bus first: a feedback loss on one bus must reach this cycle's RPDOs of all.
+        for b in &mut self.buses {
+            b.master.close_cycle();
+        }
+        self.drain_masters(now);
         if self.session_id != 0 {
             let age = now.micros_since(self.last_cmd_at);
             let t = self.cfg.timeouts;

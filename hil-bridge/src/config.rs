@@ -119,6 +119,10 @@ pub struct Timeouts {
     pub boot_timeout_ms: u32,
     /// Each SDO answer must arrive within this long, ms.
     pub sdo_timeout_ms: u32,
+    /// A drive is lost when this many cycles in a row end without its fresh TPDO (PDO
+    /// watchdog; counted once the drive is started and has answered a SYNC). 10 at 1 kHz: a
+    /// drive late once or twice does not trip, ten in a row is a dead feedback path.
+    pub feedback_loss_cycles: u32,
 }
 
 impl Default for Timeouts {
@@ -130,6 +134,7 @@ impl Default for Timeouts {
             heartbeat_timeout_ms: 250,
             boot_timeout_ms: 2_000,
             sdo_timeout_ms: 50,
+            feedback_loss_cycles: canopen::master::DEFAULT_FEEDBACK_LOSS_CYCLES,
         }
     }
 }
@@ -162,6 +167,9 @@ pub struct Config {
     #[serde(rename = "joint")]
     pub joints: Vec<JointConfig>,
 }
+
+/// Largest `timeouts.feedback_loss_cycles`: 10 s at 1 kHz, far beyond the heartbeat timeout.
+pub const MAX_FEEDBACK_LOSS_CYCLES: u32 = 10_000;
 
 fn default_cycle() -> u32 {
     1000
@@ -230,6 +238,15 @@ impl Config {
         }
         if t.sdo_timeout_ms == 0 {
             return Err(field("timeouts.sdo_timeout_ms", "must be positive"));
+        }
+        if !(1..=MAX_FEEDBACK_LOSS_CYCLES).contains(&t.feedback_loss_cycles) {
+            return Err(field(
+                "timeouts.feedback_loss_cycles",
+                format!(
+                    "must be 1..={MAX_FEEDBACK_LOSS_CYCLES} (the bridge does not run without \
+                     a PDO watchdog)"
+                ),
+            ));
         }
         if self
             .candump
@@ -426,6 +443,32 @@ mod tests {
         assert!(err(&t).contains("timeouts.watchdog_quick_stop_us"));
         let t = format!("[timeouts]\nwatchdog_us = 500\n{TWO_BUSES}");
         assert!(err(&t).contains("timeouts.watchdog_us"));
+    }
+
+    #[test]
+    fn feedback_loss_cycles_defaults_on_and_is_checked() {
+        assert_eq!(
+            Config::from_toml(TWO_BUSES)
+                .unwrap()
+                .timeouts
+                .feedback_loss_cycles,
+            10
+        );
+        let with = |v: &str| format!("[timeouts]\nfeedback_loss_cycles = {v}\n{TWO_BUSES}");
+        let c = Config::from_toml(&with("100")).unwrap();
+        assert_eq!(c.timeouts.feedback_loss_cycles, 100);
+        for bad in ["0", "10001"] {
+            let e = err(&with(bad));
+            assert!(
+                e.contains("`timeouts.feedback_loss_cycles`: must be 1..=10000"),
+                "{e}"
+            );
+        }
+        // Negative or fractional values are TOML type errors that name the key.
+        for bad in ["-1", "2.5"] {
+            let e = err(&with(bad));
+            assert!(e.contains("feedback_loss_cycles"), "{e}");
+        }
     }
 
     #[test]

@@ -3,9 +3,9 @@
 
 mod common;
 
-use canopen::Frame;
 use canopen::cia402::{State, cw};
-use canopen::master::StopCause;
+use canopen::master::{ArmError, MasterEvent, StopCause};
+use canopen::{Frame, Instant};
 use common::{CONFIG, Sim};
 use hil_bridge::bridge::{CommandRefused, DriveSummary, OperatorRefused};
 use hil_bridge::{Bridge, Command, Config, ConfigError, Event, Mode, Operator, Trip};
@@ -237,7 +237,8 @@ fn lost_heartbeat_quick_stops_every_drive_on_every_bus() {
     let mut sim = Sim::new();
     sim.boot_and_arm();
     sim.tau = Some(vec![0.5; 4]);
-    sim.joints[3].drive.set_silent(true);
+    // Heartbeats stop, TPDOs keep coming: only the heartbeat consumer can see it.
+    sim.joints[3].drive.set_heartbeat_muted(true);
     let t0 = sim.now;
     sim.run_ms(300);
     let stops = sim.safety_stops();
@@ -255,6 +256,185 @@ fn lost_heartbeat_quick_stops_every_drive_on_every_bus() {
     assert_eq!(sim.joints[0].drive.state(), State::QuickStopActive);
     assert_eq!(sim.joints[0].drive.applied_torque_permille(), 0);
     assert!(sim.now.micros_since(t0) >= 250_000);
+    // Its feedback never stopped.
+    assert!(sim.statuses.last().unwrap().fresh[3]);
+}
+
+/// (bus, node, controlword) of every RPDO1 the bridge sent at `at`, sorted.
+fn controlwords_at(sim: &Sim, at: Instant) -> Vec<(usize, u16, u16)> {
+    let mut v: Vec<_> = sim
+        .sent
+        .iter()
+        .filter(|(t, _, f)| *t == at && (0x201..=0x27F).contains(&f.id()))
+        .map(|(_, b, f)| {
+            (
+                *b,
+                f.id() - 0x200,
+                u16::from_le_bytes([f.data()[0], f.data()[1]]),
+            )
+        })
+        .collect();
+    v.sort_unstable();
+    v
+}
+
+fn all_at(cw: u16) -> Vec<(usize, u16, u16)> {
+    vec![(0, 1, cw), (0, 2, cw), (1, 1, cw), (1, 2, cw)]
+}
+
+/// `timeouts.feedback_loss_cycles` of the test config (the default).
+const FEEDBACK_LOSS_CYCLES: u64 = 10;
+
+#[test]
+fn lost_tpdos_quick_stop_every_bus_at_the_tenth_missed_cycle_and_need_reset_and_arm() {
+    let mut sim = Sim::new();
+    assert_eq!(
+        sim.bridge.config().timeouts.feedback_loss_cycles as u64,
+        FEEDBACK_LOSS_CYCLES
+    );
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(5);
+    // Nine lost TPDOs of joint 2 (bus 1, the last bus the bridge cycles), then a fresh one.
+    sim.joints[2].drive.inject_drop_tpdo(9);
+    sim.run_ms(20);
+    assert!(sim.safety_stops().is_empty(), "{:?}", sim.safety_stops());
+    assert_eq!(
+        sim.statuses[sim.statuses.len() - 20..]
+            .iter()
+            .filter(|s| !s.fresh[2])
+            .count(),
+        9
+    );
+    // Joint 2 keeps its heartbeat but sends no TPDO from the next SYNC (at t0 + 1 ms) on.
+    sim.joints[2].drive.inject_drop_tpdo(u32::MAX);
+    let t0 = sim.now;
+    let missed0 = sim.bridge.poll_bridge_status(sim.now.add_micros(1_000_000));
+    let missed0 = missed0.unwrap().drives[2].missed_feedback;
+    sim.run_ms(FEEDBACK_LOSS_CYCLES as u32 + 1);
+    // The SYNC of cycle 10 (t0 + 10 ms) is the tenth unanswered one; it still enables.
+    let at = |k: u64| t0.add_micros(k * 1000);
+    assert_eq!(
+        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES)),
+        all_at(cw::ENABLE_OPERATION)
+    );
+    // The next cycle closes it: quick stop on every drive of both buses at once.
+    assert_eq!(
+        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES + 1)),
+        all_at(cw::QUICK_STOP)
+    );
+    assert!(
+        sim.torques_since(at(FEEDBACK_LOSS_CYCLES + 1))
+            .iter()
+            .all(|&t| t == 0)
+    );
+    let stops = sim.safety_stops();
+    let [
+        Trip::Drive {
+            bus: 1,
+            node: Some(n),
+            cause: StopCause::FeedbackLost,
+        },
+    ] = stops[..]
+    else {
+        panic!("{stops:?}")
+    };
+    assert_eq!(n.get(), 1);
+    assert!(sim.events.iter().any(|e| matches!(
+        e,
+        Event::Drive {
+            bus: 1,
+            event: MasterEvent::FeedbackLost { .. }
+        }
+    )));
+    assert_eq!(sim.bridge.counters().safety_stops, 1);
+    let r = sim
+        .bridge
+        .poll_bridge_status(sim.now.add_micros(2_000_000))
+        .unwrap()
+        .clone();
+    assert_eq!(r.latched, Some(stops[0]));
+    assert_eq!(r.drives[2].missed_feedback - missed0, FEEDBACK_LOSS_CYCLES);
+    // Nothing re-enables itself: ARM is refused while latched, and after FAULT_RESET while
+    // the drive still sends no feedback.
+    sim.run_ms(300);
+    assert!(matches!(
+        sim.bridge.handle_operator(sim.now, Operator::Arm),
+        Err(OperatorRefused::Latched(_))
+    ));
+    sim.bridge
+        .handle_operator(sim.now, Operator::FaultReset)
+        .unwrap();
+    sim.run_ms(5);
+    assert_eq!(
+        sim.bridge.handle_operator(sim.now, Operator::Arm),
+        Err(OperatorRefused::Drive {
+            bus: 1,
+            err: ArmError::FeedbackLost(1)
+        })
+    );
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.applied_torque_permille() == 0)
+    );
+    // The PDO path is back: FAULT_RESET and a new ARM give torque again.
+    sim.joints[2].drive.inject_drop_tpdo(0);
+    sim.run_ms(2);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::SwitchOnDisabled)
+    );
+    sim.arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(2);
+    assert_eq!(sim.joints[2].drive.applied_torque_permille(), 125);
+    assert_eq!(sim.safety_stops().len(), 1);
+}
+
+#[test]
+fn silent_drive_is_caught_by_feedback_loss_long_before_its_heartbeat() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.5; 4]);
+    sim.run_ms(5);
+    sim.joints[1].drive.set_silent(true);
+    let t0 = sim.now;
+    sim.run_ms(FEEDBACK_LOSS_CYCLES as u32 + 1);
+    let at = |k: u64| t0.add_micros(k * 1000);
+    assert_eq!(
+        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES)),
+        all_at(cw::ENABLE_OPERATION)
+    );
+    assert_eq!(
+        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES + 1)),
+        all_at(cw::QUICK_STOP)
+    );
+    let stops = sim.safety_stops();
+    assert!(
+        matches!(
+            stops[..],
+            [Trip::Drive {
+                bus: 0,
+                node: Some(n),
+                cause: StopCause::FeedbackLost,
+            }] if n.get() == 2
+        ),
+        "{stops:?}"
+    );
+    // 11 ms after the silence, not the 250 ms of the heartbeat timeout, which still reports
+    // it later without a second stop.
+    sim.run_ms(300);
+    assert!(sim.events.iter().any(|e| matches!(
+        e,
+        Event::Drive {
+            bus: 0,
+            event: MasterEvent::HeartbeatLost { .. }
+        }
+    )));
+    assert_eq!(sim.safety_stops().len(), 1);
+    assert_eq!(sim.bridge.counters().safety_stops, 1);
 }
 
 #[test]

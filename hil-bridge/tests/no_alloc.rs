@@ -1,11 +1,76 @@
 //! The 1 kHz path of the Bridge (command, cycle, frames in and out, joint and bridge status,
-//! events) does not allocate once booted and armed.
+//! events) does not allocate once booted and armed, nor when a feedback loss trips the latch.
 
 mod common;
 
-use canopen::bus::CanBus;
+use canopen::Instant;
+use canopen::bus::{CanBus, MemPort};
 use canopen::drive::PlantFeedback;
-use hil_bridge::{Command, Mode};
+use hil_bridge::{Bridge, Command, Event, Mode};
+
+/// One cycle as the binary runs it; returns (joint status out, bridge status out, frames sent,
+/// a safety stop reported).
+fn cycle_once(
+    bridge: &mut Bridge,
+    ports: &mut [MemPort],
+    joints: &mut [common::Joint],
+    now: Instant,
+    k: i64,
+    session: i64,
+    tau: &[f64],
+) -> (bool, bool, u64, bool) {
+    let mut frames = 0;
+    for (i, j) in joints.iter_mut().enumerate() {
+        j.drive.set_feedback(PlantFeedback {
+            position_counts: (k as i32) * (i as i32 + 1),
+            velocity_counts_per_s: 0,
+            torque_actual_permille: None,
+        });
+        j.drive.handle_timeout(now);
+    }
+    let c = Command {
+        seq: 1_000_000 + k,
+        session_id: session,
+        mode: Mode::Torque,
+        tau_motor: tau,
+    };
+    let _ = bridge.handle_command(now, &c);
+    bridge.handle_timeout(now);
+    bridge.cycle(now);
+    loop {
+        let mut moved = false;
+        while let Some((b, f)) = bridge.poll_transmit() {
+            let _ = ports[b].send(&f);
+            frames += 1;
+            moved = true;
+        }
+        for j in joints.iter_mut() {
+            while let Ok(Some(f)) = j.port.try_recv() {
+                j.drive.handle_frame(now, &f);
+            }
+            while let Some(f) = j.drive.poll_transmit() {
+                let _ = j.port.send(&f);
+                moved = true;
+            }
+            while j.drive.poll_event().is_some() {}
+        }
+        for (b, port) in ports.iter_mut().enumerate() {
+            while let Ok(Some(f)) = port.try_recv() {
+                bridge.handle_frame(now, b, &f);
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    let status = bridge.poll_joint_status().is_some();
+    let report = bridge.poll_bridge_status(now).is_some();
+    let mut stopped = false;
+    while let Some(e) = bridge.poll_event() {
+        stopped |= matches!(e, Event::SafetyStop(_));
+    }
+    (status, report, frames, stopped)
+}
 
 #[test]
 fn cycle_path_does_not_allocate() {
@@ -25,56 +90,10 @@ fn cycle_path_does_not_allocate() {
     let allocs = alloc_counter::count(|| {
         for k in 0..2000i64 {
             now = now.add_micros(1000);
-            for (i, j) in joints.iter_mut().enumerate() {
-                j.drive.set_feedback(PlantFeedback {
-                    position_counts: (k as i32) * (i as i32 + 1),
-                    velocity_counts_per_s: 0,
-                    torque_actual_permille: None,
-                });
-                j.drive.handle_timeout(now);
-            }
-            let c = Command {
-                seq: 1_000_000 + k,
-                session_id: session,
-                mode: Mode::Torque,
-                tau_motor: &tau,
-            };
-            let _ = bridge.handle_command(now, &c);
-            bridge.handle_timeout(now);
-            bridge.cycle(now);
-            loop {
-                let mut moved = false;
-                while let Some((b, f)) = bridge.poll_transmit() {
-                    let _ = ports[b].send(&f);
-                    frames += 1;
-                    moved = true;
-                }
-                for j in joints.iter_mut() {
-                    while let Ok(Some(f)) = j.port.try_recv() {
-                        j.drive.handle_frame(now, &f);
-                    }
-                    while let Some(f) = j.drive.poll_transmit() {
-                        let _ = j.port.send(&f);
-                        moved = true;
-                    }
-                    while j.drive.poll_event().is_some() {}
-                }
-                for (b, port) in ports.iter_mut().enumerate() {
-                    while let Ok(Some(f)) = port.try_recv() {
-                        bridge.handle_frame(now, b, &f);
-                    }
-                }
-                if !moved {
-                    break;
-                }
-            }
-            if bridge.poll_joint_status().is_some() {
-                statuses += 1;
-            }
-            if bridge.poll_bridge_status(now).is_some() {
-                reports += 1;
-            }
-            while bridge.poll_event().is_some() {}
+            let (s, r, f, _) = cycle_once(bridge, ports, joints, now, k, session, &tau);
+            statuses += s as u32;
+            reports += r as u32;
+            frames += f;
         }
     });
     assert_eq!(allocs, 0, "allocations in 2000 cycles");
@@ -83,4 +102,20 @@ fn cycle_path_does_not_allocate() {
     assert!(frames >= 2000 * 6, "{frames}");
     assert_eq!(bridge.counters().clamped, 2000);
     assert!(bridge.all_enabled());
+    // A drive's TPDOs stop: the feedback-loss trip and the cycles after it allocate nothing.
+    joints[2].drive.inject_drop_tpdo(u32::MAX);
+    let mut stopped_at = None;
+    let allocs = alloc_counter::count(|| {
+        for k in 2000..2050i64 {
+            now = now.add_micros(1000);
+            let (.., stopped) = cycle_once(bridge, ports, joints, now, k, session, &tau);
+            if stopped && stopped_at.is_none() {
+                stopped_at = Some(k - 2000);
+            }
+        }
+    });
+    assert_eq!(allocs, 0, "allocations around the feedback-loss trip");
+    // Cycle 0 is the first unanswered SYNC; cycle 10 closes the tenth.
+    assert_eq!(stopped_at, Some(10));
+    assert_eq!(bridge.counters().safety_stops, 1);
 }

@@ -311,8 +311,12 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
 /// simulated time in hil-bridge's tests; the bridge's exit stats count the zero-torque cycles.
 pub const GUEST_WATCHDOG_US: (u64, u64) = (20_000, 100_000);
 
+/// `timeouts.feedback_loss_cycles` of hil-bridge in the UML guest (shipped: 10).
+pub const GUEST_FEEDBACK_LOSS_CYCLES: i64 = 100;
+
 /// Writes `bridge.toml` into the run directory: the scenario's bridge config with the guest
-/// watchdog ([`GUEST_WATCHDOG_US`]); returns its path.
+/// watchdog ([`GUEST_WATCHDOG_US`]) and feedback-loss allowance
+/// ([`GUEST_FEEDBACK_LOSS_CYCLES`]); returns its path.
 fn guest_bridge_config(src: &Path, run_dir: &Path) -> anyhow::Result<PathBuf> {
     let text = std::fs::read_to_string(src)
         .map_err(|e| anyhow::anyhow!("bridge config {}: {e}", src.display()))?;
@@ -329,6 +333,12 @@ fn guest_bridge_config(src: &Path, run_dir: &Path) -> anyhow::Result<PathBuf> {
     timeouts.insert(
         "watchdog_quick_stop_us".into(),
         toml::Value::Integer(stop as i64),
+    );
+    // The drive program misses slots for several ms at a time under host load: the same
+    // allowance as the drives' SYNC-loss limit (`--sync-loss-cycles 100`), not the shipped 10.
+    timeouts.insert(
+        "feedback_loss_cycles".into(),
+        toml::Value::Integer(GUEST_FEEDBACK_LOSS_CYCLES),
     );
     let out = run_dir.join("bridge.toml");
     let header = format!(
