@@ -206,6 +206,9 @@ pub struct Counters {
     /// Cycles run with zero torque because the command stream was stale.
     pub watchdog_cycles: u64,
     pub safety_stops: u64,
+    /// Feedback losses of any drive (`timeouts.feedback_loss_cycles` misses in a row), also
+    /// those while a stop was already latched.
+    pub feedback_losses: u64,
     pub events_dropped: u64,
 }
 
@@ -883,6 +886,10 @@ impl Bridge {
                         if cause != StopCause::Commanded {
                             self.trip(now, Trip::Drive { bus, node, cause });
                         }
+                    }
+                    MasterEvent::FeedbackLost { .. } => {
+                        self.counters.feedback_losses += 1;
+                        self.push(Event::Drive { bus, event: ev });
                     }
                     MasterEvent::Emergency(e) => {
                         let ji = self.node_joint[bus][e.node.get() as usize];

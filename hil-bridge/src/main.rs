@@ -514,8 +514,8 @@ impl std::fmt::Display for Stats {
         )?;
         writeln!(
             f,
-            "safety_counts     watchdog_zero_torque_cycles {} safety_stops {}",
-            self.core.watchdog_cycles, self.core.safety_stops
+            "safety_counts     watchdog_zero_torque_cycles {} safety_stops {} feedback_losses {}",
+            self.core.watchdog_cycles, self.core.safety_stops, self.core.feedback_losses
         )?;
         let c = &self.core;
         writeln!(

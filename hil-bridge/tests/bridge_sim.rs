@@ -348,6 +348,7 @@ fn lost_tpdos_quick_stop_every_bus_at_the_tenth_missed_cycle_and_need_reset_and_
         }
     )));
     assert_eq!(sim.bridge.counters().safety_stops, 1);
+    assert_eq!(sim.bridge.counters().feedback_losses, 1);
     let r = sim
         .bridge
         .poll_bridge_status(sim.now.add_micros(2_000_000))
@@ -435,6 +436,7 @@ fn silent_drive_is_caught_by_feedback_loss_long_before_its_heartbeat() {
     )));
     assert_eq!(sim.safety_stops().len(), 1);
     assert_eq!(sim.bridge.counters().safety_stops, 1);
+    assert_eq!(sim.bridge.counters().feedback_losses, 1);
 }
 
 #[test]
