@@ -13,8 +13,9 @@
 //!
 //! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat, lost feedback
 //! ([`MasterConfig::feedback_loss_cycles`] cycles in a row without a fresh TPDO), an unexpected
-//! NMT state (or an error frame) quick-stops every drive on this bus and disarms. Nothing re-enables itself: the operator
-//! calls [`DriveMaster::fault_reset`] (if a drive is in Fault) and [`DriveMaster::arm`] again.
+//! NMT state (or an error frame) quick-stops every drive on this bus and disarms. Nothing
+//! re-enables itself: the operator calls [`DriveMaster::fault_reset`] (if a drive is in Fault)
+//! and [`DriveMaster::arm`] again.
 
 use crate::Frame;
 use crate::Instant;
