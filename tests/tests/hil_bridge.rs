@@ -6,11 +6,15 @@
 //!   -1): commands before arming, ARM, 200 ms of constant torque, 10 s of a PD hold, then the
 //!   probe stops commanding (watchdog);
 //! - `fault`: the same with a drive fault raised on node 2 (bus 2) 3 s after start;
-//! - `busdown`: the same with vcan1 taken down 3 s after start.
+//! - `busdown`: the same with vcan1 taken down 3 s after start;
+//! - `refuse`: constant torque, then commands with NaN and +-inf, out of limit, in another
+//!   session and with an old seq (see bridge-probe's `refuse`);
+//! - `heartbeat`: node 2 stops its heartbeat 3 s after start (its TPDOs go on);
+//! - `feedback`: node 2 stops its TPDOs 3 s after start (its heartbeat goes on).
 //!
 //! Harness adaptations for the UML guest, each measured: the watchdog is 20/40 ms (the 3/5 ms
 //! defaults are covered under simulated time in hil-bridge/tests), the drives' SYNC-loss
-//! limit is 50 cycles, the bridge's logs and candump go to the guest's tmpfs, and a trip the
+//! limit is 50 cycles and the bridge's feedback-loss limit 100 (default 10), the bridge's logs and candump go to the guest's tmpfs, and a trip the
 //! probe sees before the scripted fault is a guest stall, after which it re-arms (printed as
 //! `early_trips` / `rearmed`). The stalls are whole-guest freezes of 20-80 ms that follow host
 //! load (the bridge's own SYNC gaps in its candump show them); with the host quiet the guest
@@ -40,8 +44,12 @@ const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
 struct Run {
     sections: Sections,
     trace: String,
+    /// The drives' trace of the `refuse` program.
+    trace_refuse: String,
     /// The bridge's own `--candump` log of the `main` program.
     candump: String,
+    /// The bridge's `--candump` logs of the other programs, by program name.
+    dumps: BTreeMap<String, String>,
     stderr: String,
 }
 
@@ -66,6 +74,7 @@ fn boot_and_run() -> Run {
     // is a ptrace round trip), so command gaps of several ms occur: the watchdog is set to
     // 20/40 ms here (the 3/5 ms defaults are covered by hil-bridge's simulated-time tests).
     let cfg = "[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 40000\n\
+               feedback_loss_cycles = 100\n\
                [[bus]]\nname = \"a\"\ninterface = \"vcan0\"\n\
                [[bus]]\nname = \"b\"\ninterface = \"vcan1\"\n\
                [[joint]]\nname = \"joint1\"\nbus = \"a\"\nnode = 1\nrated_torque_nm = 15.0\n\
@@ -86,10 +95,12 @@ fn boot_and_run() -> Run {
     let cfg = q(cfg_path.to_str().unwrap());
     let probe = q(PROBE);
     let trace = q(w.join("trace.txt").to_str().unwrap());
+    let trace_refuse = q(w.join("trace_refuse.txt").to_str().unwrap());
     // The bridge's logs go to the guest's tmpfs and are copied out after the run: a write to
     // the host filesystem (hostfs) blocks the whole UML kernel while the host does it, and on
     // a host busy writing (builds) that froze the guest for 20-50 ms.
     let candump = q(w.join("can.log").to_str().unwrap());
+    let dump_of = |name: &str| w.join(format!("can_{name}.log"));
     let one = |name: &str,
                vd_extra: &str,
                side: &str,
@@ -104,7 +115,7 @@ fn boot_and_run() -> Run {
             (sleep 0.3; exec {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} {hb_extra} > /dev/shm/bridge.out 2> /dev/shm/bridge.err) &
             hbp=$!
             {side}
-            {probe} --rt-priority 50 {probe_args}
+            {probe} {prio} {probe_args}
             echo \"probe_status=$?\"
             head -1 /proc/stat
             wait $hbp
@@ -114,15 +125,33 @@ fn boot_and_run() -> Run {
             sleep 0.4
             kill $vdp 2>/dev/null
             wait $vdp
-            if [ -f /dev/shm/can.log ]; then cp /dev/shm/can.log {candump}; rm /dev/shm/can.log; fi
+            if [ -f /dev/shm/can.log ]; then cp /dev/shm/can.log {dest}; rm /dev/shm/can.log; fi
             ip link set vcan1 up 2>/dev/null
             echo \"status=0\"
-            "
+            ",
+            // Below the drives (60) by default, as a controller whose cycles the bus
+            // timing must not wait for. The refusal timing counts cycles from a status to
+            // the probe's command: there it runs above the drives, so their physics step
+            // does not hold its command past the next SYNC.
+            prio = if name == "refuse" {
+                "--rt-priority 65"
+            } else {
+                "--rt-priority 50"
+            },
+            dest = if name == "main" {
+                candump.clone()
+            } else {
+                q(dump_of(name).to_str().unwrap())
+            }
         )
     };
+    // The trip programs hold with a small torque on top of the PD, so their zero torque after
+    // the trip is the bridge's; the bridge's candump shows the stop at the bus.
+    let trip = "--joints 2 --hold-s 1.0 --bias-tau 0.05 --then trip --trips-from-ms 2500";
+    let dump = "--candump /dev/shm/can.log";
     let consts = "--joints 2 --const-tau 0.75,0.25 --const-ms 200";
     let script = format!(
-        "cd {wd}\n{}{}{}",
+        "cd {wd}\n{}{}{}{}{}{}",
         one(
             "main",
             &format!("--trace {trace}"),
@@ -135,22 +164,46 @@ fn boot_and_run() -> Run {
             "fault",
             "--inject ms:3000:2:fault=0x2310",
             "",
-            "--joints 2 --hold-s 1.0 --then trip --trips-from-ms 2500",
+            &format!("{trip} --rearm-after-trip"),
             6.0,
-            "",
+            dump,
         ),
         one(
             "busdown",
             "",
             "(sleep 3; ip link set vcan1 down) &",
-            "--joints 2 --hold-s 1.0 --then trip --trips-from-ms 2500",
+            trip,
             6.0,
             "",
+        ),
+        one(
+            "refuse",
+            &format!("--trace {trace_refuse}"),
+            "",
+            &format!("{consts} --hold-s 0.3 --then refuse --max-tau 15,5"),
+            4.0,
+            dump,
+        ),
+        one(
+            "heartbeat",
+            "--inject ms:3000:2:mute-heartbeat",
+            "",
+            trip,
+            6.0,
+            dump,
+        ),
+        one(
+            "feedback",
+            "--inject ms:3000:2:drop-tpdo=4294967295",
+            "",
+            &format!("{trip} --cause-unseen"),
+            6.0,
+            dump,
         ),
         wd = q(w.to_str().unwrap()),
     );
     let env = vcan(VcanOptions {
-        timeout: Duration::from_secs(90 + 2 * hold as u64),
+        timeout: Duration::from_secs(120 + 2 * hold as u64),
         rt_priority: Some(10),
         ..Default::default()
     });
@@ -162,7 +215,9 @@ fn boot_and_run() -> Run {
             return Run {
                 sections: Sections::default(),
                 trace: String::new(),
+                trace_refuse: String::new(),
                 candump: String::new(),
+                dumps: BTreeMap::new(),
                 stderr: format!("harness error: {e}"),
             };
         }
@@ -179,7 +234,15 @@ fn boot_and_run() -> Run {
     Run {
         sections,
         trace: std::fs::read_to_string(w.join("trace.txt")).unwrap_or_default(),
+        trace_refuse: std::fs::read_to_string(w.join("trace_refuse.txt")).unwrap_or_default(),
         candump: std::fs::read_to_string(w.join("can.log")).unwrap_or_default(),
+        dumps: ["fault", "heartbeat", "feedback", "refuse"]
+            .into_iter()
+            .map(|n| {
+                let text = std::fs::read_to_string(dump_of(n)).unwrap_or_default();
+                (n.to_owned(), text)
+            })
+            .collect(),
         stderr: out.stderr_str(),
     }
 }
@@ -212,8 +275,11 @@ fn num(l: &str, key: &str) -> f64 {
 
 /// (node, sync, target, applied, position, statusword) rows of the drives' trace.
 fn trace_rows() -> Vec<(u8, u64, i16, i16, i64, u16)> {
-    run()
-        .trace
+    rows_of(&run().trace)
+}
+
+fn rows_of(trace: &str) -> Vec<(u8, u64, i16, i16, i64, u16)> {
+    trace
         .lines()
         .filter(|l| !l.starts_with('#'))
         .filter_map(|l| {
@@ -228,6 +294,102 @@ fn trace_rows() -> Vec<(u8, u64, i16, i16, i64, u16)> {
             ))
         })
         .collect()
+}
+
+/// A frame of a bridge candump: time (s, the bridge's clock), interface, id, data.
+struct Logged<'a> {
+    t: f64,
+    iface: &'a str,
+    id: u32,
+    data: Vec<u8>,
+}
+
+fn frames(log: &str) -> Vec<Logged<'_>> {
+    log.lines()
+        .filter_map(|l| {
+            let mut it = l.split_whitespace();
+            let t = it
+                .next()?
+                .strip_prefix('(')?
+                .strip_suffix(')')?
+                .parse()
+                .ok()?;
+            let iface = it.next()?;
+            let (id, hex) = it.next()?.split_once('#')?;
+            let data = (0..hex.len() / 2)
+                .map(|k| u8::from_str_radix(hex.get(2 * k..2 * k + 2)?, 16).ok())
+                .collect::<Option<Vec<u8>>>()?;
+            Some(Logged {
+                t,
+                iface,
+                id: u32::from_str_radix(id, 16).ok()?,
+                data,
+            })
+        })
+        .collect()
+}
+
+fn dump(name: &str) -> &'static str {
+    let d = run().dumps.get(name).map_or("", |d| d.as_str());
+    assert!(!d.is_empty(), "no candump of `{name}`");
+    d
+}
+
+/// The (controlword, target torque) of an RPDO1 to `node`.
+fn rpdo1(f: &Logged, node: u32) -> Option<(u16, i16)> {
+    (f.id == 0x200 + node && f.data.len() >= 4).then(|| {
+        (
+            u16::from_le_bytes([f.data[0], f.data[1]]),
+            i16::from_le_bytes([f.data[2], f.data[3]]),
+        )
+    })
+}
+
+/// The cycle, counted from `t` on `iface`, whose RPDO1 to `node` is the first that `want`
+/// accepts: 1 when it rides on the first SYNC after `t` (a cycle's RPDOs go out before its
+/// SYNC).
+fn cycle_of(
+    log: &[Logged],
+    iface: &str,
+    node: u32,
+    t: f64,
+    want: impl Fn(u16, i16) -> bool,
+) -> Option<usize> {
+    let mut syncs = 0;
+    for f in log.iter().filter(|f| f.t >= t && f.iface == iface) {
+        if f.id == 0x080 {
+            syncs += 1;
+        } else if let Some((cw, tau)) = rpdo1(f, node)
+            && want(cw, tau)
+        {
+            return Some(syncs + 1);
+        }
+    }
+    None
+}
+
+/// The cycle after `t_fault` whose RPDO1 first carries the quick-stop controlword with zero
+/// torque.
+fn quick_stop_cycle(log: &[Logged], iface: &str, node: u32, t_fault: f64) -> Option<usize> {
+    cycle_of(log, iface, node, t_fault, |cw, tau| {
+        cw == 0x0002 && tau == 0
+    })
+}
+
+/// `(kind, sent at [s])` of bridge-probe's `bad_round` lines.
+fn bad_rounds(b: &str) -> Vec<(&str, f64)> {
+    b.lines()
+        .filter(|l| l.starts_with("bad_round "))
+        .map(|l| (field(l, "kind").expect("kind="), num(l, "sent_us") * 1e-6))
+        .collect()
+}
+
+/// Both drives' quick-stop cycles after `t_fault` (node 1 on vcan0, node 2 on vcan1).
+fn quick_stop_cycles(log: &[Logged], t_fault: f64) -> [Option<usize>; 2] {
+    [
+        quick_stop_cycle(log, "vcan0", 1, t_fault),
+        quick_stop_cycle(log, "vcan1", 2, t_fault),
+    ]
 }
 
 #[test]
@@ -401,6 +563,247 @@ fn drive_fault_quick_stops_every_drive_within_two_cycles() {
     // 0x2310 = 8976, on joint 5.
     assert!(f.contains("8976"), "{f}");
     assert!(b.contains("SAFETY"), "{b}");
+    // At the bus: node 2's EMCY (0x082, code 0x2310) is the fault; both buses carry the
+    // quick-stop controlword within 2 cycles of it.
+    let log = frames(dump("fault"));
+    let emcy = log
+        .iter()
+        .find(|f| f.id == 0x082 && f.data.get(..2) == Some(&[0x10, 0x23]))
+        .expect("node 2's EMCY 0x2310 in the candump");
+    let qs = quick_stop_cycles(&log, emcy.t);
+    eprintln!("fault: EMCY at {:.6} s, quick stop in cycle {qs:?}", emcy.t);
+    assert!(qs.iter().all(|c| c.is_some_and(|c| c <= 2)), "{qs:?}");
+    // Nothing re-enables itself: 200 ms of commands in the old session after the trip found
+    // every status out of session with zero torque; FAULT_RESET and ARM then armed again.
+    let a = line(b, "after_trip ");
+    assert!(num(a, "statuses") >= 100.0, "{a}");
+    assert_eq!(num(a, "reenabled"), 0.0, "{a}");
+    assert_eq!(field(a, "rearmed"), Some("true"), "{a}");
+}
+
+#[test]
+fn lost_heartbeat_quick_stops_every_drive_within_two_cycles() {
+    let b = section("heartbeat");
+    let t = line(b, "trip ");
+    let h = line(b, "heartbeat ");
+    // Node 2 is joint 1 (0-based); its TPDOs went on, so its state is seen too.
+    assert_eq!(num(h, "lost_joint"), 1.0, "{h}");
+    let due = num(h, "expiry_seq");
+    assert!(due > 0.0 && num(t, "trip_seq") > 0.0, "{t}\n{h}");
+    // The cycle of the loss is found by the bridge's clock (last heartbeat + 250 ms): the stop
+    // is not early (a status is within a cycle of its SYNC) and within 2 cycles.
+    for key in ["zero_seq", "qs_all_seq"] {
+        let v = num(t, key);
+        assert!(
+            v >= due - 1.0 && v - due <= 2.0,
+            "{key}: {t}\n{h}\n{}",
+            line(b, "trip_window")
+        );
+    }
+    assert!(b.contains("SAFETY") && b.contains("HeartbeatLost"), "{b}");
+    // At the bus: node 2's last heartbeat (0x702) plus the 250 ms timeout is the fault; both
+    // buses carry the quick-stop controlword within 2 cycles of it.
+    let log = frames(dump("heartbeat"));
+    let last_hb = log
+        .iter()
+        .filter(|f| f.id == 0x702 && f.data == [0x05])
+        .map(|f| f.t)
+        .fold(f64::NAN, f64::max);
+    assert!(last_hb.is_finite(), "no heartbeat of node 2 in the candump");
+    let qs = quick_stop_cycles(&log, last_hb + 0.250);
+    eprintln!("heartbeat: last at {last_hb:.6} s, quick stop in cycle {qs:?}");
+    assert!(qs.iter().all(|c| c.is_some_and(|c| c <= 2)), "{qs:?}");
+}
+
+#[test]
+fn lost_feedback_quick_stops_every_drive_within_two_cycles() {
+    let b = section("feedback");
+    let t = line(b, "trip ");
+    let trip = num(t, "trip_seq");
+    assert!(trip > 0.0, "{t}");
+    // The trip is the bridge's answer to the 100th cycle in a row without node 2's TPDO
+    // (`feedback_loss_cycles` here; the exact count is asserted under simulated time in
+    // hil-bridge/tests): zero torque and node 1 (the other bus) stopped within 2 cycles.
+    // Node 2's state is not seen any more (its TPDOs are what stopped).
+    assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
+    assert!(num(t, "qs_first_bus_seq") - trip <= 2.0, "{t}");
+    assert!(b.contains("SAFETY") && b.contains("FeedbackLost"), "{b}");
+    // At the bus: after node 2's last TPDO (0x182) on vcan1, the 100th cycle without one is
+    // the fault; counted in SYNCs from that TPDO, both buses carry the quick-stop
+    // controlword by cycle 102 (the exact count, 101 with a punctual drive, is asserted under
+    // simulated time; a drive late just before its TPDOs stop can only bring it earlier).
+    let log = frames(dump("feedback"));
+    let last_tpdo = log
+        .iter()
+        .filter(|f| f.id == 0x182)
+        .map(|f| f.t)
+        .fold(f64::NAN, f64::max);
+    assert!(last_tpdo.is_finite(), "no TPDO of node 2 in the candump");
+    let qs = quick_stop_cycles(&log, last_tpdo);
+    eprintln!("feedback: last TPDO at {last_tpdo:.6} s, quick stop in cycle {qs:?}");
+    assert!(
+        qs.iter()
+            .all(|c| c.is_some_and(|c| (90..=102).contains(&c))),
+        "{qs:?}"
+    );
+    let s = line(b, "safety_counts ");
+    assert!(
+        s.split_whitespace()
+            .skip_while(|w| *w != "feedback_losses")
+            .nth(1)
+            .and_then(|v| v.parse::<u64>().ok())
+            .is_some_and(|n| n >= 1),
+        "{s}"
+    );
+}
+
+/// The counter `key=` of the bridge's `commands` stats line.
+fn bridge_count(b: &str, key: &str) -> f64 {
+    num(line(b, "commands "), key)
+}
+
+#[test]
+fn non_finite_commands_zero_every_joint_within_two_cycles_and_are_counted() {
+    let b = section("refuse");
+    let nf = line(b, "nonfinite ");
+    let after: Vec<f64> = field(nf, "zero_after")
+        .expect("zero_after=")
+        .split(',')
+        .map(|v| v.parse().expect("a number"))
+        .collect();
+    assert_eq!(after.len(), 3, "{nf}");
+    // NaN, +inf and -inf: at the bus, each answered by zero torque to both drives on the
+    // first or second SYNC after the probe sent it (the second when the command was still on
+    // its way at the first); before it, the constant 50 and -50 per mille.
+    let log = frames(dump("refuse"));
+    let rounds = bad_rounds(b);
+    let mut cycles = Vec::new();
+    for &(kind, sent) in rounds
+        .iter()
+        .filter(|r| r.0.contains("inf") || r.0 == "nan")
+    {
+        let c = [
+            cycle_of(&log, "vcan0", 1, sent, |_, tau| tau == 0),
+            cycle_of(&log, "vcan1", 2, sent, |_, tau| tau == 0),
+        ];
+        cycles.push((kind, c));
+    }
+    eprintln!("non-finite commands, zero torque in cycle: {cycles:?}");
+    assert_eq!(cycles.len(), 3, "{b}");
+    assert!(
+        cycles
+            .iter()
+            .all(|(_, c)| c.iter().all(|c| c.is_some_and(|c| c <= 2))),
+        "{cycles:?}"
+    );
+    // No status ever showed a non-finite commanded torque.
+    assert_eq!(num(nf, "raw_statuses"), 0.0, "{nf}");
+    // Counted one by one, and reported.
+    assert_eq!(bridge_count(b, "non_finite"), num(nf, "sent"), "{b}");
+    assert!(b.contains("not finite"), "{b}");
+    // At the drives: the zero reached 0x6071 on both nodes, in runs of SYNCs.
+    let rows = rows_of(&run().trace_refuse);
+    for node in 1..=2u8 {
+        let (mut best, mut cur) = (0, 0);
+        for r in rows.iter().filter(|r| r.0 == node && r.5 & 0x6F == 0x27) {
+            cur = if r.2 == 0 { cur + 1 } else { 0 };
+            best = best.max(cur);
+        }
+        assert!(best >= 8, "node {node}: longest run of zero target {best}");
+    }
+}
+
+#[test]
+fn out_of_limit_commands_are_clamped_at_max_torque_within_two_cycles() {
+    let b = section("refuse");
+    let c = line(b, "clamp ");
+    assert_eq!(field(c, "commanded"), Some("15.000000,5.000000"), "{c}");
+    // At the bus: +-1000 per mille (max_torque_nm = rated; joint 2 reversed) on the first or
+    // second SYNC after the probe sent +100 Nm.
+    let log = frames(dump("refuse"));
+    let (_, sent) = *bad_rounds(b)
+        .iter()
+        .find(|r| r.0 == "clamp")
+        .expect("a clamp round");
+    let cycles = [
+        cycle_of(&log, "vcan0", 1, sent, |_, tau| tau == 1000),
+        cycle_of(&log, "vcan1", 2, sent, |_, tau| tau == -1000),
+    ];
+    eprintln!("clamped command in cycle {cycles:?}");
+    assert!(
+        cycles.iter().all(|c| c.is_some_and(|c| c <= 2)),
+        "{cycles:?}"
+    );
+    assert!(
+        log.iter()
+            .filter_map(|f| rpdo1(f, 1).or_else(|| rpdo1(f, 2)))
+            .all(|(_, tau)| tau.abs() <= 1000),
+        "an RPDO beyond 1000 per mille"
+    );
+    assert_eq!(num(c, "over_max_statuses"), 0.0, "{c}");
+    // Two joints clamped per command.
+    assert_eq!(bridge_count(b, "clamped"), 2.0 * num(c, "sent"), "{b}");
+    // At the drives: +-1000 per mille (max_torque_nm = rated), joint 2 reversed, never more.
+    let rows = rows_of(&run().trace_refuse);
+    assert!(rows.len() > 1000, "trace has {} rows", rows.len());
+    assert!(
+        rows.iter().all(|r| r.2.abs() <= 1000),
+        "a target beyond 1000"
+    );
+    for (node, want) in [(1u8, 1000i16), (2, -1000)] {
+        let n = rows.iter().filter(|r| r.0 == node && r.2 == want).count();
+        assert!(n >= 8, "node {node}: {n} SYNCs with 0x6071 = {want}");
+    }
+}
+
+#[test]
+fn commands_of_another_session_or_an_old_seq_are_refused_and_counted() {
+    let b = section("refuse");
+    let w = line(b, "wrong_cmds ");
+    // None of them changed the torque (they asked for twice the constant one), neither in the
+    // statuses nor at the bus: no RPDO of 100 / -100 per mille in the 15 ms after each.
+    assert_eq!(num(w, "applied"), 0.0, "{w}");
+    let log = frames(dump("refuse"));
+    for &(kind, sent) in bad_rounds(b)
+        .iter()
+        .filter(|r| r.0 == "session" || r.0 == "stale")
+    {
+        let applied = log
+            .iter()
+            .filter(|f| f.t >= sent && f.t < sent + 0.015)
+            .filter(|f| {
+                rpdo1(f, 1).is_some_and(|r| r.1 == 100) || rpdo1(f, 2).is_some_and(|r| r.1 == -100)
+            })
+            .count();
+        assert_eq!(
+            applied, 0,
+            "{kind}: {applied} RPDOs carried the refused torque"
+        );
+        let kept = log
+            .iter()
+            .filter(|f| f.t >= sent && f.t < sent + 0.010)
+            .filter(|f| rpdo1(f, 1).is_some_and(|r| r.1 == 50))
+            .count();
+        assert!(kept >= 5, "{kind}: {kept} RPDOs kept the constant torque");
+    }
+    assert_eq!(
+        bridge_count(b, "stale_seq"),
+        num(w, "stale_seq_sent"),
+        "{b}"
+    );
+    // Session 0 before arming counts as a wrong session too; a re-arm after a guest stall
+    // can add late commands of the old session.
+    let expected = num(line(b, "pre_arm"), "sent") + num(w, "wrong_session_sent");
+    let got = bridge_count(b, "wrong_session");
+    if b.contains("refuse_attempt") {
+        assert!(got >= expected, "{b}");
+    } else {
+        assert_eq!(got, expected, "{b}");
+    }
+    // The bridge took valid commands again in the same session, without a trip.
+    let e = line(b, "refuse_end ");
+    assert_eq!(field(e, "tripped"), Some("false"), "{e}");
+    assert!(num(e, "resumed_statuses") >= 20.0, "{e}");
 }
 
 #[test]

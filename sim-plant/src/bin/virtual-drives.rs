@@ -19,7 +19,8 @@
 //! Fault injection (`--inject`, repeatable) at a SYNC count of the node's bus or at a time:
 //! `sync:<n>:<node>:<action>` or `ms:<t>:<node>:<action>`, action one of `drop-tx=<frames>`,
 //! `drop-rx=<frames>`, `delay-tx=<us>` (0 ends it), `silent`, `talk`, `fault=<code>`,
-//! `corrupt=<frames>` (bits flipped), `truncate=<frames>` (last byte dropped).
+//! `corrupt=<frames>` (bits flipped), `truncate=<frames>` (last byte dropped),
+//! `mute-heartbeat` (the heartbeat stops, PDOs go on), `drop-tpdo=<n>` (TPDOs only).
 //!
 //! The same injections arrive over LCM with `--inject-lcm-url URL`: a `hil.drive_inject` on
 //! `HIL_DRIVE_INJECT` (the spec's fields typed: `when`, `at`, `node`, `action`, `param`;
@@ -117,6 +118,8 @@ enum Action {
     DropRx(u32),
     DelayTx(u64),
     Silent(bool),
+    MuteHeartbeat,
+    DropTpdo(u32),
     Fault(u16),
     Corrupt(u32, Corruption),
 }
@@ -139,7 +142,7 @@ fn parse_int(s: &str, what: &str, spec: &str) -> anyhow::Result<u64> {
 
 /// `--inject` action names, the `hil.drive_inject` action each stands for, and whether it
 /// takes `=<n>` (the message's `param`).
-const ACTIONS: [(&str, i8, bool); 8] = [
+const ACTIONS: [(&str, i8, bool); 10] = [
     ("drop-tx", DriveInject::DROP_TX, true),
     ("drop-rx", DriveInject::DROP_RX, true),
     ("delay-tx", DriveInject::DELAY_TX, true),
@@ -148,6 +151,8 @@ const ACTIONS: [(&str, i8, bool); 8] = [
     ("fault", DriveInject::FAULT, true),
     ("corrupt", DriveInject::CORRUPT, true),
     ("truncate", DriveInject::TRUNCATE, true),
+    ("mute-heartbeat", DriveInject::MUTE_HEARTBEAT, false),
+    ("drop-tpdo", DriveInject::DROP_TPDO, true),
 ];
 
 /// An `--inject` spec as the `hil.drive_inject` it stands for (the one checked form of both).
@@ -222,7 +227,9 @@ fn injection(m: &DriveInject) -> Result<Injection, String> {
         ),
         DriveInject::CORRUPT => Action::Corrupt(frames()?, Corruption::FlipBits),
         DriveInject::TRUNCATE => Action::Corrupt(frames()?, Corruption::Truncate),
-        a => return Err(format!("action {a} is not one of DROP_TX..TRUNCATE")),
+        DriveInject::MUTE_HEARTBEAT => Action::MuteHeartbeat,
+        DriveInject::DROP_TPDO => Action::DropTpdo(frames()?),
+        a => return Err(format!("action {a} is not one of DROP_TX..DROP_TPDO")),
     };
     Ok(Injection {
         when,
@@ -670,6 +677,8 @@ fn apply_injections(
             Action::DropRx(k) => d.inject_drop_rx(k),
             Action::DelayTx(us) => d.inject_delay_tx(us),
             Action::Silent(s) => d.set_silent(s),
+            Action::MuteHeartbeat => d.set_heartbeat_muted(true),
+            Action::DropTpdo(k) => d.inject_drop_tpdo(k),
             Action::Fault(code) => d.raise_fault(now, code),
             Action::Corrupt(k, how) => d.inject_corrupt_tx(k, how),
         }
@@ -707,6 +716,16 @@ mod tests {
         assert_eq!(
             parse_injection("sync:1:1:silent").unwrap().action,
             Action::Silent(true)
+        );
+        assert_eq!(
+            parse_injection("ms:3000:2:mute-heartbeat").unwrap().action,
+            Action::MuteHeartbeat
+        );
+        assert_eq!(
+            parse_injection("ms:3000:2:drop-tpdo=4294967295")
+                .unwrap()
+                .action,
+            Action::DropTpdo(u32::MAX)
         );
         for bad in [
             "sync:1:1",
@@ -768,7 +787,7 @@ mod tests {
             (|m| m.at = -1, "at -1"),
             (|m| m.node = 0, "node 0"),
             (|m| m.node = -5, "node -5"),
-            (|m| m.action = 9, "action 9"),
+            (|m| m.action = 11, "action 11"),
             (|m| m.param = -1, "param -1"),
             (
                 |m| {

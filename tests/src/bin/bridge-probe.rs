@@ -3,7 +3,8 @@
 //! Sends commands with session 0 before arming (they must be refused), ARMs, applies a
 //! constant motor torque for `--const-ms`, then holds the arm with a motor-side PD for
 //! `--hold-s` while measuring the command-to-status round trip, then either stops commanding
-//! (`--then watchdog`) or keeps holding until the bridge ends the session (`--then trip`).
+//! (`--then watchdog`), keeps holding until the bridge ends the session (`--then trip`), or
+//! sends commands the bridge must refuse or clamp (`--then refuse`, see [`refuse`]).
 //! Prints `key=value` lines for the test to assert on.
 
 use clap::Parser;
@@ -32,7 +33,11 @@ struct Args {
     kp: f64,
     #[arg(long, default_value_t = 0.01)]
     kd: f64,
-    /// `watchdog`, `trip` or `none`.
+    /// A constant motor torque (Nm, every joint) added to the PD of the hold, so the zero
+    /// torque of a trip is not the PD's own zero at rest.
+    #[arg(long, default_value_t = 0.0)]
+    bias_tau: f64,
+    /// `watchdog`, `trip`, `refuse` or `none`.
     #[arg(long, default_value = "none")]
     then: String,
     #[arg(long, default_value_t = 1)]
@@ -47,6 +52,32 @@ struct Args {
     /// a guest stall; the probe re-arms and goes on.
     #[arg(long, default_value_t = 0)]
     trips_from_ms: u64,
+    /// The bridge's timeouts.heartbeat_timeout_ms: a trip while a drive's heartbeat is older
+    /// than this (in the bridge status) is a heartbeat loss, not a stall.
+    #[arg(long, default_value_t = 250)]
+    heartbeat_timeout_ms: i64,
+    /// The joints' max_torque_nm in the bridge config (`--then refuse` checks the clamp).
+    #[arg(long, value_delimiter = ',')]
+    max_tau: Vec<f64>,
+    /// With `--then trip`: after the trip, check for 200 ms that nothing re-enables itself,
+    /// then FAULT_RESET and ARM again.
+    #[arg(long)]
+    rearm_after_trip: bool,
+    /// With `--then trip`: the scripted fault shows in no status (a drive whose TPDOs stop
+    /// keeps its last state there), so any trip after `--trips-from-ms` is the scripted one.
+    #[arg(long)]
+    cause_unseen: bool,
+}
+
+/// What the bridge status (10 Hz) tells about the drives' heartbeats, per drive.
+#[derive(Clone, Copy, Default)]
+struct Heartbeats {
+    /// Bridge time of each drive's last heartbeat (status utime minus heartbeat age), us.
+    last_hb_utime: [i64; 16],
+    /// The oldest heartbeat age in the latest status, us.
+    max_age_us: i64,
+    /// The drive index with that age.
+    oldest: usize,
 }
 
 fn pct(v: &mut [u64], p: f64) -> u64 {
@@ -110,9 +141,13 @@ impl Probe {
     }
     fn send(&mut self, session: i64, tau: &[f64]) {
         self.seq += 1;
+        self.send_seq(self.seq, session, tau);
+    }
+    /// A command with the given seq (an old one is the stale-seq case).
+    fn send_seq(&mut self, seq: i64, session: i64, tau: &[f64]) {
         let c = JointCommand {
             utime: 0,
-            seq: self.seq,
+            seq,
             session_id: session,
             mode: JointCommand::TORQUE,
             num_joints: self.n as i32,
@@ -146,12 +181,21 @@ impl Probe {
         }
         armed
     }
-    /// After a trip: FAULT_RESET, let the bridge take it, then [`arm`](Self::arm) again. The
-    /// new session, or `None` (printed) when the drives did not reach Operation Enabled.
+    /// After a trip: FAULT_RESET, wait (at most 1 s) for a status with no drive in FAULT, then
+    /// [`arm`](Self::arm) again. The new session, or `None` (printed) when the drives did not
+    /// reach Operation Enabled.
     fn rearm(&mut self) -> Option<i64> {
         self.operator(OperatorCommand::FAULT_RESET);
-        std::thread::sleep(Duration::from_millis(50));
-        self.drain(|_, _| {});
+        let t = Instant::now();
+        let mut cleared = false;
+        while !cleared && t.elapsed() < Duration::from_secs(1) {
+            std::thread::sleep(Duration::from_millis(1));
+            self.drain(|_, s| {
+                cleared = s.session_id == 0
+                    && !s.drive_state.contains(&JointStatus::FAULT)
+                    && s.fault_code.iter().all(|&c| c == 0);
+            });
+        }
         let s = self.arm(Duration::from_secs(3));
         if s.is_none() {
             println!("rearm failed");
@@ -189,15 +233,29 @@ fn main() {
         let _ = tx.send((Instant::now(), s));
     })
     .expect("subscribe");
-    // A bus the bridge reports off (`--then trip` tells the scripted bus-down from a stall).
+    // A bus the bridge reports off, or a drive without heartbeat (`--then trip` tells the
+    // scripted bus-down and heartbeat loss from a stall). The callback runs inside
+    // `handle_timeout` on this thread: the lock is never contended.
     let bus_off = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let bo = bus_off.clone();
+    let heartbeats = std::sync::Arc::new(std::sync::Mutex::new(Heartbeats::default()));
+    let (bo, hbs) = (bus_off.clone(), heartbeats.clone());
     lcm.subscribe(channels::HIL_BRIDGE_STATUS, move |_, b: BridgeStatus| {
         if b.buses.iter().any(|x| x.state == BusStatus::BUS_OFF) {
             bo.store(true, std::sync::atomic::Ordering::Relaxed);
         }
+        let mut h = hbs.lock().unwrap_or_else(|e| e.into_inner());
+        h.max_age_us = 0;
+        for (i, d) in b.drives.iter().enumerate().take(16) {
+            h.last_hb_utime[i] = b.utime - d.heartbeat_age_us;
+            if d.heartbeat_age_us > h.max_age_us {
+                (h.max_age_us, h.oldest) = (d.heartbeat_age_us, i);
+            }
+        }
     })
     .expect("subscribe");
+    let hb_lost = |hbs: &std::sync::Mutex<Heartbeats>| {
+        hbs.lock().unwrap_or_else(|e| e.into_inner()).max_age_us >= a.heartbeat_timeout_ms * 1000
+    };
     let n = a.joints;
     let mut p = Probe {
         lcm,
@@ -217,9 +275,11 @@ fn main() {
     // Before arming: commands with session 0 must not reach the drives.
     let mut pre_nonzero = 0;
     let mut pre_statuses = 0;
+    let mut pre_sent = 0;
     let t = Instant::now();
     while t.elapsed() < Duration::from_millis(a.pre_arm_ms) {
         p.send(0, &vec![0.5; n]);
+        pre_sent += 1;
         p.drain(|_, s| {
             pre_statuses += 1;
             if s.tau_commanded.iter().any(|&x| x != 0.0) {
@@ -228,7 +288,7 @@ fn main() {
         });
         std::thread::sleep(period);
     }
-    println!("pre_arm statuses={pre_statuses} nonzero_tau={pre_nonzero}");
+    println!("pre_arm sent={pre_sent} statuses={pre_statuses} nonzero_tau={pre_nonzero}");
     let t = Instant::now();
     let armed = p.arm(Duration::from_secs(5));
     let Some(mut session) = armed else {
@@ -295,9 +355,9 @@ fn main() {
     {
         let tau: Vec<f64> = match &p.last {
             Some(s) => (0..n)
-                .map(|i| -a.kp * (s.q_motor[i] - q0[i]) - a.kd * s.qd_motor[i])
+                .map(|i| a.bias_tau - a.kp * (s.q_motor[i] - q0[i]) - a.kd * s.qd_motor[i])
                 .collect(),
-            None => vec![0.0; n],
+            None => vec![a.bias_tau; n],
         };
         p.send(session, &tau);
         sent_at.push_back((p.seq, Instant::now()));
@@ -331,15 +391,19 @@ fn main() {
         });
         let mut stall_trip = false;
         if a.then == "trip" && tripped_at.is_some() && first_fault_seq.is_none() {
-            // The scripted trips show their cause: a drive in FAULT, or a bus the bridge
-            // reports off (its status comes at 10 Hz, so watch for 150 ms). A trip without
-            // either, or before `--trips-from-ms`, is the watchdog after a guest stall.
+            // The scripted trips show their cause: a drive in FAULT, a bus the bridge
+            // reports off, or a drive whose heartbeat is older than the timeout (the bridge
+            // status comes at 10 Hz, so watch for 150 ms). A trip without any of them, or
+            // before `--trips-from-ms`, is the watchdog after a guest stall.
             let early = start.elapsed() < Duration::from_millis(a.trips_from_ms);
             let t_trip = Instant::now();
-            while !early
-                && t_trip.elapsed() < Duration::from_millis(150)
-                && first_fault_seq.is_none()
-                && !bus_off.load(std::sync::atomic::Ordering::Relaxed)
+            let shown = |f: Option<i64>| {
+                a.cause_unseen
+                    || f.is_some()
+                    || bus_off.load(std::sync::atomic::Ordering::Relaxed)
+                    || hb_lost(&heartbeats)
+            };
+            while !early && t_trip.elapsed() < Duration::from_millis(150) && !shown(first_fault_seq)
             {
                 p.drain(|_, s| {
                     if log.len() < log.capacity() {
@@ -351,9 +415,7 @@ fn main() {
                 });
                 std::thread::sleep(period);
             }
-            stall_trip = early
-                || (first_fault_seq.is_none()
-                    && !bus_off.load(std::sync::atomic::Ordering::Relaxed));
+            stall_trip = early || !shown(first_fault_seq);
         }
         if stall_trip {
             // Start over in a fresh session so the fault is measured from an armed state.
@@ -404,6 +466,9 @@ fn main() {
             next += period;
             std::thread::sleep(next.saturating_duration_since(Instant::now()));
         }
+    }
+    if a.then == "refuse" {
+        refuse(&mut p, session, &tau_c, &a.max_tau);
     }
     // After the hold: watch the statuses for what the bridge did.
     let last_cmd = p.seq;
@@ -465,6 +530,14 @@ fn main() {
             qs_half.map_or(-1, |z| z.0),
             qs_all.map_or(-1, |z| z.0)
         );
+        // The statuses around the trip, for a failure's message: seq:states/commanded zero.
+        let t0 = tripped_at.unwrap_or(0);
+        let around: Vec<String> = log
+            .iter()
+            .filter(|s| (t0 - 2..=t0 + 5).contains(&s.seq))
+            .map(|s| format!("{}:{:?}/{}", s.seq, s.drive_state(), s.tau_zero as u8))
+            .collect();
+        println!("trip_window {}", around.join(" "));
         if let Some(s) = log.last() {
             println!(
                 "final states={:?} faults={:?} session={}",
@@ -473,6 +546,232 @@ fn main() {
                 s.session_id
             );
         }
+        let hb = *heartbeats.lock().unwrap_or_else(|e| e.into_inner());
+        if hb.max_age_us >= a.heartbeat_timeout_ms * 1000 {
+            // The bridge's clock: the drive's last heartbeat plus the timeout is the instant
+            // the loss is due; the first status at or after it is the cycle of the fault.
+            let expiry = hb.last_hb_utime[hb.oldest] + a.heartbeat_timeout_ms * 1000;
+            let due = find(&|s| s.utime >= expiry);
+            println!(
+                "heartbeat lost_joint={} last_hb_utime={} expiry_seq={}",
+                hb.oldest,
+                hb.last_hb_utime[hb.oldest],
+                due.map_or(-1, |d| d.0)
+            );
+        }
+        if a.rearm_after_trip {
+            // Nothing re-enables itself: 200 ms more of commands in the old session, then the
+            // operator's FAULT_RESET and ARM.
+            let (mut statuses, mut in_session) = (0, 0);
+            let t = Instant::now();
+            while t.elapsed() < Duration::from_millis(200) {
+                p.send(session, &vec![0.1; n]);
+                p.drain(|_, s| {
+                    statuses += 1;
+                    if s.session_id != 0 || !s.tau_commanded.iter().all(|&x| x == 0.0) {
+                        in_session += 1;
+                    }
+                });
+                std::thread::sleep(period);
+            }
+            let s = p.rearm();
+            println!(
+                "after_trip statuses={statuses} reenabled={in_session} rearmed={} new_session={}",
+                s.is_some(),
+                s.unwrap_or(0)
+            );
+        }
     }
     println!("probe done");
+}
+
+/// `--then refuse`: the commands the bridge must not pass on, each after 30 ms of valid ones
+/// (the constant torque `tau_c`), at 1 ms:
+/// - 10 commands with NaN, then +inf, then -inf in one joint: refused, every joint to zero;
+/// - 10 commands of +-100 Nm: clamped to `max_tau`;
+/// - 10 commands in another session, then 10 repeating an old seq: refused, the last valid
+///   torque stays.
+///
+/// `*_after` counts cycles (bridge status seq) from the status right after which the probe
+/// sent the first bad command to the first status that shows the bridge's answer: 1 when the
+/// bridge answered with its next SYNC. A trip during the
+/// phase (a guest stall fires the watchdog) restarts it in a new session, at most 3 times; the
+/// `*_sent` totals cover every attempt, as the bridge's counters do.
+fn refuse(p: &mut Probe, mut session: i64, tau_c: &[f64], max_tau: &[f64]) {
+    let n = p.n;
+    let period = Duration::from_millis(1);
+    let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-9);
+    let double: Vec<f64> = tau_c.iter().map(|t| 2.0 * t).collect();
+    let big: Vec<f64> = (0..n)
+        .map(|i| if tau_c[i] < 0.0 { -100.0 } else { 100.0 })
+        .collect();
+    let clamped: Vec<f64> = (0..n)
+        .map(|i| big[i].signum() * max_tau.get(i).copied().unwrap_or(f64::NAN))
+        .collect();
+    let (mut nonfinite_sent, mut clamp_sent, mut wrong_session_sent, mut stale_sent) = (0, 0, 0, 0);
+    for attempt in 0..3 {
+        let mut tripped = false;
+        let mut next = Instant::now();
+        // One 1 ms step: `send` the command, hand every status to `f`.
+        let mut step =
+            |p: &mut Probe, send: &dyn Fn(&mut Probe), f: &mut dyn FnMut(&JointStatus)| {
+                send(p);
+                p.drain(|_, s| {
+                    tripped |= s.session_id != session;
+                    f(s);
+                });
+                next += period;
+                std::thread::sleep(next.saturating_duration_since(Instant::now()));
+            };
+        let valid = |p: &mut Probe| p.send(session, tau_c);
+        let last_seen = |p: &Probe| p.last.as_ref().map_or(-1, |s| s.seq);
+        // `bad_round` lines of this attempt, printed at the end for the one that counts.
+        let mut rounds: Vec<String> = Vec::new();
+        // Runs 30 valid steps, then 10 bad ones; the first status after the first bad
+        // command for which `answer` holds, as cycles after the last one seen before it.
+        let mut round = |p: &mut Probe,
+                         kind: &str,
+                         bad: &dyn Fn(&mut Probe),
+                         answer: &dyn Fn(&JointStatus) -> bool,
+                         wrong: &dyn Fn(&JointStatus) -> bool|
+         -> (i64, u32) {
+            let (mut first, mut wrongs) = (None, 0);
+            for _ in 0..30 {
+                step(p, &valid, &mut |_| {});
+            }
+            // Sent as soon as a new status is in: the bridge has closed that cycle and reads
+            // the command before its next SYNC, so its answer is due in the next status.
+            let seen = last_seen(p);
+            let t = Instant::now();
+            while last_seen(p) == seen && t.elapsed() < Duration::from_millis(5) {
+                std::thread::sleep(Duration::from_micros(50));
+                p.drain(|_, _| {});
+            }
+            let before = last_seen(p);
+            // CLOCK_MONOTONIC, the clock of the bridge's candump.
+            let sent_us = can_linux::clock::now_ns() / 1000;
+            for _ in 0..10 {
+                step(p, bad, &mut |s| {
+                    if first.is_none() && s.seq > before && answer(s) {
+                        first = Some(s.seq);
+                    }
+                    wrongs += wrong(s) as u32;
+                });
+            }
+            // The answer to the last bad commands may come after them.
+            for _ in 0..3 {
+                step(p, &valid, &mut |s| {
+                    if first.is_none() && s.seq > before && answer(s) {
+                        first = Some(s.seq);
+                    }
+                });
+            }
+            let after = first.map_or(-1, |f| f - before);
+            rounds.push(format!(
+                "bad_round kind={kind} sent_us={sent_us} status_after={after} wrong_statuses={wrongs}"
+            ));
+            (after, wrongs)
+        };
+        let mut zero_after = Vec::new();
+        let mut raw = 0;
+        for (k, (v, kind)) in [
+            (f64::NAN, "nan"),
+            (f64::INFINITY, "inf"),
+            (f64::NEG_INFINITY, "-inf"),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let bad = move |p: &mut Probe| {
+                let mut t = tau_c.to_vec();
+                t[k % n] = v;
+                p.send(session, &t)
+            };
+            let (after, wrongs) = round(
+                p,
+                kind,
+                &bad,
+                &|s| s.tau_commanded.iter().all(|&x| x == 0.0),
+                &|s| s.tau_commanded.iter().any(|x| !x.is_finite()),
+            );
+            nonfinite_sent += 10;
+            zero_after.push(after);
+            raw += wrongs;
+        }
+        let (clamp_after, over) = round(
+            p,
+            "clamp",
+            &|p| p.send(session, &big),
+            &|s| close(&s.tau_commanded, &clamped),
+            &|s| {
+                s.tau_commanded
+                    .iter()
+                    .zip(max_tau)
+                    .any(|(x, m)| x.abs() > m + 1e-9)
+            },
+        );
+        clamp_sent += 10;
+        let (_, applied_session) = round(
+            p,
+            "session",
+            &|p| p.send(session + 1, &double),
+            &|_| false,
+            &|s| close(&s.tau_commanded, &double),
+        );
+        wrong_session_sent += 10;
+        let (_, applied_stale) = round(
+            p,
+            "stale",
+            &|p| {
+                let old = p.seq - 5;
+                p.send_seq(old, session, &double)
+            },
+            &|_| false,
+            &|s| close(&s.tau_commanded, &double),
+        );
+        stale_sent += 10;
+        // Valid commands again: the bridge takes them in the same session.
+        let mut resumed = 0;
+        for _ in 0..30 {
+            step(p, &valid, &mut |s| {
+                resumed += close(&s.tau_commanded, tau_c) as u32
+            });
+        }
+        if tripped && attempt < 2 {
+            println!("refuse_attempt {attempt} tripped (re-armed)");
+            match p.rearm() {
+                Some(s) => session = s,
+                None => break,
+            }
+            continue;
+        }
+        for r in &rounds {
+            println!("{r}");
+        }
+        let list = |v: &[i64]| {
+            v.iter()
+                .map(|x| x.to_string())
+                .collect::<Vec<_>>()
+                .join(",")
+        };
+        println!(
+            "nonfinite sent={nonfinite_sent} zero_after={} raw_statuses={raw}",
+            list(&zero_after)
+        );
+        println!(
+            "clamp sent={clamp_sent} after={clamp_after} commanded={} over_max_statuses={over}",
+            clamped
+                .iter()
+                .map(|x| format!("{x:.6}"))
+                .collect::<Vec<_>>()
+                .join(",")
+        );
+        println!(
+            "wrong_cmds wrong_session_sent={wrong_session_sent} stale_seq_sent={stale_sent} \
+             applied={}",
+            applied_session + applied_stale
+        );
+        println!("refuse_end tripped={tripped} resumed_statuses={resumed} session={session}");
+        return;
+    }
 }
