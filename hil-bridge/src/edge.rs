@@ -3,8 +3,9 @@
 //! The joint-status fill reuses the message's `Vec` capacity, so after the first message it
 //! does not allocate.
 
-use crate::bridge::{BridgeStatus, Command, DriveSummary, JointStatus, Mode, Operator};
+use crate::bridge::{BridgeStatus, Command, DriveSummary, JointStatus, Mode, Operator, Trip};
 use canopen::cia402::State;
+use canopen::master::StopCause;
 use lcmtypes::hil;
 
 /// A decoded `joint_command` as a core command. Modes other than TORQUE mean zero torque.
@@ -120,6 +121,37 @@ pub fn bridge_status(s: &BridgeStatus, overruns: i64, out: &mut hil::BridgeStatu
         o.error_frames = b.error_frames as i64;
         o.tx_dropped = b.tx_dropped as i64;
     }
+    let (stop, bus, node, code) = s
+        .latched
+        .map_or((hil::BridgeStatus::STOP_NONE, -1, 0, 0), stop_code);
+    out.safety_stop = stop;
+    out.safety_stop_bus = bus;
+    out.safety_stop_node = node;
+    out.safety_stop_code = code;
+}
+
+/// A latched trip as the bridge status's (safety_stop, bus, node, code).
+fn stop_code(t: Trip) -> (i8, i32, i8, i32) {
+    type B = hil::BridgeStatus;
+    match t {
+        Trip::Operator => (B::STOP_OPERATOR, -1, 0, 0),
+        Trip::Watchdog => (B::STOP_WATCHDOG, -1, 0, 0),
+        Trip::BusFault { bus } => (B::STOP_BUS_FAULT, bus as i32, 0, 0),
+        Trip::Drive { bus, node, cause } => {
+            let (stop, code) = match cause {
+                StopCause::DriveFault => (B::STOP_DRIVE_FAULT, 0),
+                StopCause::Emergency(c) => (B::STOP_EMERGENCY, c as i32),
+                StopCause::HeartbeatLost => (B::STOP_HEARTBEAT_LOST, 0),
+                StopCause::FeedbackLost => (B::STOP_FEEDBACK_LOST, 0),
+                StopCause::UnexpectedNmtState(n) => (B::STOP_NMT_STATE, n as i32),
+                StopCause::BusError(class) => (B::STOP_BUS_ERROR, class as i32),
+                // A bus master's own quick stop is the bridge's (operator or watchdog), which
+                // latches as such; reported as the operator's should it ever be the cause.
+                StopCause::Commanded => (B::STOP_OPERATOR, 0),
+            };
+            (stop, bus as i32, node.map_or(0, |n| n.get() as i8), code)
+        }
+    }
 }
 
 #[cfg(test)]
@@ -222,7 +254,70 @@ mod tests {
         assert_eq!(out.drives[1].heartbeat_age_us, -1);
         assert_eq!(out.buses[0].name, "arm_a");
         assert_eq!(out.buses[0].state, hil::BusStatus::ERROR_WARNING);
+        assert_eq!(
+            (out.safety_stop, out.safety_stop_bus, out.safety_stop_node),
+            (hil::BridgeStatus::STOP_NONE, -1, 0)
+        );
         let bytes = out.encode_to_vec().unwrap();
         assert_eq!(hil::BridgeStatus::decode(&bytes).unwrap(), out);
+    }
+
+    #[test]
+    fn a_latched_stop_is_reported_with_its_bus_node_and_code() {
+        use canopen::cia301::NodeId;
+        type B = hil::BridgeStatus;
+        let node = NodeId::new(5).ok();
+        let drive = |cause| Trip::Drive {
+            bus: 1,
+            node,
+            cause,
+        };
+        let cases = [
+            (Trip::Watchdog, (B::STOP_WATCHDOG, -1, 0, 0)),
+            (Trip::Operator, (B::STOP_OPERATOR, -1, 0, 0)),
+            (Trip::BusFault { bus: 0 }, (B::STOP_BUS_FAULT, 0, 0, 0)),
+            (
+                drive(StopCause::HeartbeatLost),
+                (B::STOP_HEARTBEAT_LOST, 1, 5, 0),
+            ),
+            (
+                drive(StopCause::FeedbackLost),
+                (B::STOP_FEEDBACK_LOST, 1, 5, 0),
+            ),
+            (drive(StopCause::DriveFault), (B::STOP_DRIVE_FAULT, 1, 5, 0)),
+            (
+                drive(StopCause::Emergency(0x2310)),
+                (B::STOP_EMERGENCY, 1, 5, 0x2310),
+            ),
+            (
+                drive(StopCause::UnexpectedNmtState(
+                    canopen::cia301::NmtState::Stopped,
+                )),
+                (B::STOP_NMT_STATE, 1, 5, 4),
+            ),
+            (
+                Trip::Drive {
+                    bus: 0,
+                    node: None,
+                    cause: StopCause::BusError(0x40),
+                },
+                (B::STOP_BUS_ERROR, 0, 0, 0x40),
+            ),
+        ];
+        for (trip, want) in cases {
+            let s = BridgeStatus {
+                latched: Some(trip),
+                ..Default::default()
+            };
+            let mut out = B::default();
+            bridge_status(&s, 0, &mut out);
+            let got = (
+                out.safety_stop,
+                out.safety_stop_bus,
+                out.safety_stop_node,
+                out.safety_stop_code,
+            );
+            assert_eq!(got, want, "{trip:?}");
+        }
     }
 }

@@ -92,7 +92,7 @@ static void encode_known(FILE *out) {
             {127, 5, HIL_DRIVE_STATUS_UNKNOWN, 0xffff, 0x0080, 0x7500, INT64_MAX, 4, 5, 6},
         };
         hil_bus_status b[1] = {{"can0", HIL_BUS_STATUS_ERROR_PASSIVE, 0.375, 100, 200, 3, 0}};
-        hil_bridge_status s = {5, 6, 7, 8, 2, d, 1, b};
+        hil_bridge_status s = {5, 6, 7, 8, 2, d, 1, b, 4, 1, 127, 0x2310};
         n = hil_bridge_status_encode(buf, 0, sizeof buf, &s);
         put_record(out, IDX_BRIDGE_STATUS, buf, n);
     }

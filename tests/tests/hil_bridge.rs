@@ -37,6 +37,7 @@ use common::{build_sibling, field, q, vcan};
 use hil_tests::Cmd;
 use hil_tests::sections::Sections;
 use hil_tests::vcan::VcanOptions;
+use lcmtypes::hil::BridgeStatus as Bs;
 
 const PROBE: &str = env!("CARGO_BIN_EXE_bridge-probe");
 const WORKSPACE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/..");
@@ -196,7 +197,7 @@ fn boot_and_run() -> Run {
             "feedback",
             "--inject ms:3000:2:drop-tpdo=4294967295",
             "",
-            &format!("{trip} --cause-unseen"),
+            trip,
             6.0,
             dump,
         ),
@@ -384,6 +385,17 @@ fn bad_rounds(b: &str) -> Vec<(&str, f64)> {
         .collect()
 }
 
+/// Asserts the latched stop the bridge status reported (`cause`, `cause_node` of the probe's
+/// trip line).
+fn assert_cause(t: &str, causes: &[i8], node: f64) {
+    let c = num(t, "cause") as i8;
+    assert!(
+        causes.contains(&c),
+        "safety_stop {c}, want one of {causes:?}: {t}"
+    );
+    assert_eq!(num(t, "cause_node"), node, "{t}");
+}
+
 /// How many cycles a drive's reported state may trail the bridge's quick stop in the joint
 /// statuses: the state comes from the drive's TPDO, and the drives' program in the UML guest
 /// answers late in 1-3 % of cycles (a status then carries the previous state). The 2-cycle
@@ -563,6 +575,11 @@ fn drive_fault_quick_stops_every_drive_within_two_cycles() {
     let t = line(b, "trip ");
     let fault = num(t, "fault_seq");
     assert!(fault > 0.0, "{t}");
+    // Reported in the bridge status: the EMCY or the Fault statusword, whichever came first.
+    assert_cause(t, &[Bs::STOP_EMERGENCY, Bs::STOP_DRIVE_FAULT], 2.0);
+    if num(t, "cause") as i8 == Bs::STOP_EMERGENCY {
+        assert_eq!(num(t, "cause_code"), 8976.0, "{t}");
+    }
     assert!(num(t, "zero_seq") - fault <= 2.0, "{t}");
     assert!(num(t, "qs_all_seq") - fault <= STATE_LAG_CYCLES, "{t}");
     let f = line(b, "final ");
@@ -594,6 +611,7 @@ fn lost_heartbeat_quick_stops_every_drive_within_two_cycles() {
     let h = line(b, "heartbeat ");
     // Node 2 is joint 1 (0-based); its TPDOs went on, so its state is seen too.
     assert_eq!(num(h, "lost_joint"), 1.0, "{h}");
+    assert_cause(t, &[Bs::STOP_HEARTBEAT_LOST], 2.0);
     let due = num(h, "expiry_seq");
     assert!(due > 0.0 && num(t, "trip_seq") > 0.0, "{t}\n{h}");
     // The cycle of the loss is found by the bridge's clock (last heartbeat + 250 ms): the zero
@@ -628,6 +646,7 @@ fn lost_feedback_quick_stops_every_drive_within_two_cycles() {
     let t = line(b, "trip ");
     let trip = num(t, "trip_seq");
     assert!(trip > 0.0, "{t}");
+    assert_cause(t, &[Bs::STOP_FEEDBACK_LOST], 2.0);
     // The trip is the bridge's answer to the 100th cycle in a row without node 2's TPDO
     // (`feedback_loss_cycles` here; the exact count is asserted under simulated time in
     // hil-bridge/tests): zero torque within 2 cycles, node 1 (the other bus) reports its
@@ -819,6 +838,7 @@ fn bus_down_on_one_bus_quick_stops_the_other_within_two_cycles() {
     let t = line(b, "trip ");
     let trip = num(t, "trip_seq");
     assert!(trip > 0.0, "{t}");
+    assert_cause(t, &[Bs::STOP_BUS_FAULT], 0.0);
     assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
     assert!(num(t, "qs_first_bus_seq") - trip <= STATE_LAG_CYCLES, "{t}");
     assert!(

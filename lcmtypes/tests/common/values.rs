@@ -62,6 +62,10 @@ pub fn bridge_status() -> BridgeStatus {
             error_frames: 3,
             tx_dropped: 0,
         }],
+        safety_stop: BridgeStatus::STOP_EMERGENCY,
+        safety_stop_bus: 1,
+        safety_stop_node: 127,
+        safety_stop_code: 0x2310,
     }
 }
 

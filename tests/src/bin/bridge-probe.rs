@@ -9,7 +9,7 @@
 
 use clap::Parser;
 use lcmtypes::channels;
-use lcmtypes::hil::{BridgeStatus, BusStatus, JointCommand, JointStatus, OperatorCommand};
+use lcmtypes::hil::{BridgeStatus, JointCommand, JointStatus, OperatorCommand};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
@@ -63,15 +63,15 @@ struct Args {
     /// then FAULT_RESET and ARM again.
     #[arg(long)]
     rearm_after_trip: bool,
-    /// With `--then trip`: the scripted fault shows in no status (a drive whose TPDOs stop
-    /// keeps its last state there), so any trip after `--trips-from-ms` is the scripted one.
-    #[arg(long)]
-    cause_unseen: bool,
 }
 
-/// What the bridge status (10 Hz) tells about the drives' heartbeats, per drive.
+/// What the latest bridge status (10 Hz) tells: the drives' heartbeats and the latched stop.
 #[derive(Clone, Copy, Default)]
-struct Heartbeats {
+struct BridgeView {
+    /// The bridge status's seq.
+    seq: i64,
+    /// `safety_stop`, `safety_stop_node` and `safety_stop_code`.
+    stop: (i8, i8, i32),
     /// Bridge time of each drive's last heartbeat (status utime minus heartbeat age), us.
     last_hb_utime: [i64; 16],
     /// The oldest heartbeat age in the latest status, us.
@@ -233,17 +233,15 @@ fn main() {
         let _ = tx.send((Instant::now(), s));
     })
     .expect("subscribe");
-    // A bus the bridge reports off, or a drive without heartbeat (`--then trip` tells the
-    // scripted bus-down and heartbeat loss from a stall). The callback runs inside
-    // `handle_timeout` on this thread: the lock is never contended.
-    let bus_off = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let heartbeats = std::sync::Arc::new(std::sync::Mutex::new(Heartbeats::default()));
-    let (bo, hbs) = (bus_off.clone(), heartbeats.clone());
+    // The bridge's latched stop tells a scripted trip from a stall's watchdog, its heartbeat
+    // ages time the heartbeat loss. The callback runs inside `handle_timeout` on this thread:
+    // the lock is never contended.
+    let view = std::sync::Arc::new(std::sync::Mutex::new(BridgeView::default()));
+    let hbs = view.clone();
     lcm.subscribe(channels::HIL_BRIDGE_STATUS, move |_, b: BridgeStatus| {
-        if b.buses.iter().any(|x| x.state == BusStatus::BUS_OFF) {
-            bo.store(true, std::sync::atomic::Ordering::Relaxed);
-        }
         let mut h = hbs.lock().unwrap_or_else(|e| e.into_inner());
+        h.seq = b.seq;
+        h.stop = (b.safety_stop, b.safety_stop_node, b.safety_stop_code);
         h.max_age_us = 0;
         for (i, d) in b.drives.iter().enumerate().take(16) {
             h.last_hb_utime[i] = b.utime - d.heartbeat_age_us;
@@ -253,9 +251,7 @@ fn main() {
         }
     })
     .expect("subscribe");
-    let hb_lost = |hbs: &std::sync::Mutex<Heartbeats>| {
-        hbs.lock().unwrap_or_else(|e| e.into_inner()).max_age_us >= a.heartbeat_timeout_ms * 1000
-    };
+    let latest = || *view.lock().unwrap_or_else(|e| e.into_inner());
     let n = a.joints;
     let mut p = Probe {
         lcm,
@@ -350,6 +346,8 @@ fn main() {
     let hold = Duration::from_secs_f64(a.hold_s);
     let mut next = Instant::now();
     let mut first_fault_seq = None;
+    // The scripted trip's (safety_stop, node, code) from the bridge status.
+    let mut stop_cause: Option<(i8, i8, i32)> = None;
     let mut early_trips = 0;
     while t.elapsed() < hold || (a.then == "trip" && tripped_at.is_none() && t.elapsed() < hold * 5)
     {
@@ -390,20 +388,17 @@ fn main() {
             }
         });
         let mut stall_trip = false;
-        if a.then == "trip" && tripped_at.is_some() && first_fault_seq.is_none() {
-            // The scripted trips show their cause: a drive in FAULT, a bus the bridge
-            // reports off, or a drive whose heartbeat is older than the timeout (the bridge
-            // status comes at 10 Hz, so watch for 150 ms). A trip without any of them, or
-            // before `--trips-from-ms`, is the watchdog after a guest stall.
+        if a.then == "trip" && tripped_at.is_some() && stop_cause.is_none() {
+            // The first bridge status after the trip names the latched stop (it comes at
+            // 10 Hz, so wait up to 150 ms). A watchdog stop, or any stop before
+            // `--trips-from-ms`, is a guest stall.
             let early = start.elapsed() < Duration::from_millis(a.trips_from_ms);
             let t_trip = Instant::now();
-            let shown = |f: Option<i64>| {
-                a.cause_unseen
-                    || f.is_some()
-                    || bus_off.load(std::sync::atomic::Ordering::Relaxed)
-                    || hb_lost(&heartbeats)
-            };
-            while !early && t_trip.elapsed() < Duration::from_millis(150) && !shown(first_fault_seq)
+            let seq0 = latest().seq;
+            let stop = || latest().stop;
+            while !early
+                && t_trip.elapsed() < Duration::from_millis(150)
+                && (latest().seq == seq0 || stop().0 == BridgeStatus::STOP_NONE)
             {
                 p.drain(|_, s| {
                     if log.len() < log.capacity() {
@@ -415,7 +410,12 @@ fn main() {
                 });
                 std::thread::sleep(period);
             }
-            stall_trip = early || !shown(first_fault_seq);
+            let s = stop();
+            stall_trip =
+                early || matches!(s.0, BridgeStatus::STOP_NONE | BridgeStatus::STOP_WATCHDOG);
+            if !stall_trip {
+                stop_cause = Some(s);
+            }
         }
         if stall_trip {
             // Start over in a fresh session so the fault is measured from an armed state.
@@ -522,8 +522,10 @@ fn main() {
         let zero = find(&|s| s.session_id == 0 && s.tau_zero);
         let qs_half = find(&|s| s.drive_state()[..n / 2].iter().all(|&d| in_stop(d)));
         let qs_all = find(&|s| s.drive_state().iter().all(|&d| in_stop(d)));
+        let (cause, cause_node, cause_code) = stop_cause.unwrap_or((-1, 0, 0));
         println!(
-            "trip trip_seq={} fault_seq={} zero_seq={} qs_first_bus_seq={} qs_all_seq={}",
+            "trip cause={cause} cause_node={cause_node} cause_code={cause_code} trip_seq={} \
+             fault_seq={} zero_seq={} qs_first_bus_seq={} qs_all_seq={}",
             tripped_at.unwrap_or(-1),
             first_fault_seq.unwrap_or(-1),
             zero.map_or(-1, |z| z.0),
@@ -546,7 +548,7 @@ fn main() {
                 s.session_id
             );
         }
-        let hb = *heartbeats.lock().unwrap_or_else(|e| e.into_inner());
+        let hb = latest();
         if hb.max_age_us >= a.heartbeat_timeout_ms * 1000 {
             // The bridge's clock: the drive's last heartbeat plus the timeout is the instant
             // the loss is due; the first status at or after it is the cycle of the fault.
