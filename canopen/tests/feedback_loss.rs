@@ -15,6 +15,18 @@ fn sim_with_limit(drives: usize, limit: u32) -> Sim {
     Sim::with(drives, |m| m.feedback_loss_cycles = limit, |_| {})
 }
 
+/// Three drives, limit N, armed with 0.5 Nm on each and 20 ms run, events taken.
+fn armed_with_torque() -> Sim {
+    let mut sim = sim_with_limit(3, N);
+    sim.boot_and_arm();
+    for i in 0..3 {
+        sim.master.set_torque(i, 0.5).unwrap();
+    }
+    sim.run_ms(20);
+    sim.take_events();
+    sim
+}
+
 /// Controlword of the RPDO1 to `node` sent at `at`.
 fn controlword_at(sim: &Sim, node: u16, at: Instant) -> Option<u16> {
     sim.log.iter().find_map(|(t, f)| {
@@ -33,13 +45,7 @@ fn stops(ev: &[MasterEvent]) -> Vec<(Option<u8>, StopCause)> {
 
 #[test]
 fn dropped_tpdos_trip_at_the_nth_missed_cycle_then_reset_and_rearm_work() {
-    let mut sim = sim_with_limit(3, N);
-    sim.boot_and_arm();
-    for i in 0..3 {
-        sim.master.set_torque(i, 0.5).unwrap();
-    }
-    sim.run_ms(20);
-    sim.take_events();
+    let mut sim = armed_with_torque();
     let base = sim.master.errors(1).unwrap();
     // Drive 2 keeps its heartbeat and SDO server but sends no TPDO from the next SYNC on.
     sim.drives[1].inject_drop_tpdo(u32::MAX);
@@ -175,13 +181,7 @@ fn boot_and_the_walk_to_operation_enabled_do_not_trip() {
 
 #[test]
 fn a_silent_drive_is_lost_by_feedback_long_before_its_heartbeat() {
-    let mut sim = sim_with_limit(3, N);
-    sim.boot_and_arm();
-    for i in 0..3 {
-        sim.master.set_torque(i, 0.5).unwrap();
-    }
-    sim.run_ms(20);
-    sim.take_events();
+    let mut sim = armed_with_torque();
     sim.drives[2].set_silent(true);
     sim.run_ms(N + 1);
     let ev = sim.take_events();

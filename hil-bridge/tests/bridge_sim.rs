@@ -285,6 +285,22 @@ fn all_at(cw: u16) -> Vec<(usize, u16, u16)> {
 /// `timeouts.feedback_loss_cycles` of the test config (the default).
 const FEEDBACK_LOSS_CYCLES: u64 = 10;
 
+/// Runs the feedback-loss limit and one cycle more from `t0`, the cycle before the first
+/// unanswered SYNC: the limit-th cycle still enables every drive, the next quick-stops every
+/// drive of both buses at once.
+fn assert_quick_stop_after_feedback_loss(sim: &mut Sim, t0: Instant) {
+    sim.run_ms(FEEDBACK_LOSS_CYCLES as u32 + 1);
+    let at = |k: u64| t0.add_micros(k * 1000);
+    assert_eq!(
+        controlwords_at(sim, at(FEEDBACK_LOSS_CYCLES)),
+        all_at(cw::ENABLE_OPERATION)
+    );
+    assert_eq!(
+        controlwords_at(sim, at(FEEDBACK_LOSS_CYCLES + 1)),
+        all_at(cw::QUICK_STOP)
+    );
+}
+
 #[test]
 fn lost_tpdos_quick_stop_every_bus_at_the_tenth_missed_cycle_and_need_reset_and_arm() {
     let mut sim = Sim::new();
@@ -311,18 +327,10 @@ fn lost_tpdos_quick_stop_every_bus_at_the_tenth_missed_cycle_and_need_reset_and_
     let t0 = sim.now;
     let missed0 = sim.bridge.poll_bridge_status(sim.now.add_micros(1_000_000));
     let missed0 = missed0.unwrap().drives[2].missed_feedback;
-    sim.run_ms(FEEDBACK_LOSS_CYCLES as u32 + 1);
-    // The SYNC of cycle 10 (t0 + 10 ms) is the tenth unanswered one; it still enables.
+    // The SYNC of cycle 10 (t0 + 10 ms) is the tenth unanswered one; it still enables. The
+    // next cycle closes it.
+    assert_quick_stop_after_feedback_loss(&mut sim, t0);
     let at = |k: u64| t0.add_micros(k * 1000);
-    assert_eq!(
-        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES)),
-        all_at(cw::ENABLE_OPERATION)
-    );
-    // The next cycle closes it: quick stop on every drive of both buses at once.
-    assert_eq!(
-        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES + 1)),
-        all_at(cw::QUICK_STOP)
-    );
     assert!(
         sim.torques_since(at(FEEDBACK_LOSS_CYCLES + 1))
             .iter()
@@ -402,16 +410,7 @@ fn silent_drive_is_caught_by_feedback_loss_long_before_its_heartbeat() {
     sim.run_ms(5);
     sim.joints[1].drive.set_silent(true);
     let t0 = sim.now;
-    sim.run_ms(FEEDBACK_LOSS_CYCLES as u32 + 1);
-    let at = |k: u64| t0.add_micros(k * 1000);
-    assert_eq!(
-        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES)),
-        all_at(cw::ENABLE_OPERATION)
-    );
-    assert_eq!(
-        controlwords_at(&sim, at(FEEDBACK_LOSS_CYCLES + 1)),
-        all_at(cw::QUICK_STOP)
-    );
+    assert_quick_stop_after_feedback_loss(&mut sim, t0);
     let stops = sim.safety_stops();
     assert!(
         matches!(

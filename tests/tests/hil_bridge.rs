@@ -330,6 +330,11 @@ fn frames(log: &str) -> Vec<Logged<'_>> {
         .collect()
 }
 
+/// The time of the last frame `pick` accepts.
+fn last_time(log: &[Logged], pick: impl Fn(&Logged) -> bool) -> Option<f64> {
+    log.iter().filter(|f| pick(f)).map(|f| f.t).reduce(f64::max)
+}
+
 fn dump(name: &str) -> &'static str {
     let d = run().dumps.get(name).map_or("", |d| d.as_str());
     assert!(!d.is_empty(), "no candump of `{name}`");
@@ -629,42 +634,41 @@ fn lost_heartbeat_quick_stops_every_drive_within_two_cycles() {
     // At the bus: node 2's last heartbeat (0x702) plus the 250 ms timeout is the fault; both
     // buses carry the quick-stop controlword within 2 cycles of it.
     let log = frames(dump("heartbeat"));
-    let last_hb = log
-        .iter()
-        .filter(|f| f.id == 0x702 && f.data == [0x05])
-        .map(|f| f.t)
-        .fold(f64::NAN, f64::max);
-    assert!(last_hb.is_finite(), "no heartbeat of node 2 in the candump");
+    let last_hb = last_time(&log, |f| f.id == 0x702 && f.data == [0x05])
+        .expect("a heartbeat of node 2 in the candump");
     let qs = quick_stop_cycles(&log, last_hb + 0.250);
     eprintln!("heartbeat: last at {last_hb:.6} s, quick stop in cycle {qs:?}");
     assert!(qs.iter().all(|c| c.is_some_and(|c| c <= 2)), "{qs:?}");
 }
 
-#[test]
-fn lost_feedback_quick_stops_every_drive_within_two_cycles() {
-    let b = section("feedback");
+/// The output and `trip` line of program `name`, after the checks every trip of one drive's or bus's
+/// cause shares: the cause reported in the bridge status and the log, zero torque in the
+/// statuses within 2 cycles of the trip, node 1 (bus a) reporting its stop. Node 2's state is
+/// not asserted: in these programs its TPDOs or its bus are what stopped.
+fn trip_of(name: &str, cause: i8, node: f64, logged: &str) -> (&'static str, &'static str) {
+    let b = section(name);
     let t = line(b, "trip ");
     let trip = num(t, "trip_seq");
     assert!(trip > 0.0, "{t}");
-    assert_cause(t, &[Bs::STOP_FEEDBACK_LOST], 2.0);
-    // The trip is the bridge's answer to the 100th cycle in a row without node 2's TPDO
-    // (`feedback_loss_cycles` here; the exact count is asserted under simulated time in
-    // hil-bridge/tests): zero torque within 2 cycles, node 1 (the other bus) reports its
-    // stop. Node 2's state is not seen any more (its TPDOs are what stopped).
+    assert_cause(t, &[cause], node);
+    assert!(b.contains("SAFETY") && b.contains(logged), "{b}");
     assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
     assert!(num(t, "qs_first_bus_seq") - trip <= STATE_LAG_CYCLES, "{t}");
-    assert!(b.contains("SAFETY") && b.contains("FeedbackLost"), "{b}");
+    (b, t)
+}
+
+#[test]
+fn lost_feedback_quick_stops_every_drive_within_two_cycles() {
+    // The trip is the bridge's answer to the 100th cycle in a row without node 2's TPDO
+    // (`feedback_loss_cycles` here; the exact count is asserted under simulated time in
+    // hil-bridge/tests).
+    let (b, _) = trip_of("feedback", Bs::STOP_FEEDBACK_LOST, 2.0, "FeedbackLost");
     // At the bus: after node 2's last TPDO (0x182) on vcan1, the 100th cycle without one is
     // the fault; counted in SYNCs from that TPDO, both buses carry the quick-stop
     // controlword by cycle 102 (the exact count, 101 with a punctual drive, is asserted under
     // simulated time; a drive late just before its TPDOs stop can only bring it earlier).
     let log = frames(dump("feedback"));
-    let last_tpdo = log
-        .iter()
-        .filter(|f| f.id == 0x182)
-        .map(|f| f.t)
-        .fold(f64::NAN, f64::max);
-    assert!(last_tpdo.is_finite(), "no TPDO of node 2 in the candump");
+    let last_tpdo = last_time(&log, |f| f.id == 0x182).expect("a TPDO of node 2 in the candump");
     let qs = quick_stop_cycles(&log, last_tpdo);
     eprintln!("feedback: last TPDO at {last_tpdo:.6} s, quick stop in cycle {qs:?}");
     assert!(
@@ -834,26 +838,11 @@ fn commands_of_another_session_or_an_old_seq_are_refused_and_counted() {
 
 #[test]
 fn bus_down_on_one_bus_quick_stops_the_other_within_two_cycles() {
-    let b = section("busdown");
-    let t = line(b, "trip ");
-    let trip = num(t, "trip_seq");
-    assert!(trip > 0.0, "{t}");
-    assert_cause(t, &[Bs::STOP_BUS_FAULT], 0.0);
-    assert!(num(t, "zero_seq") - trip <= 2.0, "{t}");
-    assert!(num(t, "qs_first_bus_seq") - trip <= STATE_LAG_CYCLES, "{t}");
-    assert!(
-        b.contains("SAFETY") && b.contains("BusFault { bus: 1 }"),
-        "{b}"
-    );
+    trip_of("busdown", Bs::STOP_BUS_FAULT, 0.0, "BusFault { bus: 1 }");
     // At the bus: the last frame the bridge got onto vcan1 marks the interface going down;
     // vcan0 carries the quick-stop controlword within 2 cycles of it.
     let log = frames(dump("busdown"));
-    let last_b = log
-        .iter()
-        .filter(|f| f.iface == "vcan1")
-        .map(|f| f.t)
-        .fold(f64::NAN, f64::max);
-    assert!(last_b.is_finite(), "no vcan1 frame in the candump");
+    let last_b = last_time(&log, |f| f.iface == "vcan1").expect("a vcan1 frame in the candump");
     let qs = quick_stop_cycle(&log, "vcan0", 1, last_b);
     eprintln!("busdown: last vcan1 frame at {last_b:.6} s, vcan0 quick stop in cycle {qs:?}");
     assert!(qs.is_some_and(|c| c <= 2), "{qs:?}");
