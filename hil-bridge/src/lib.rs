@@ -5,6 +5,8 @@
 //!   joint units and signs, sessions, command checks, watchdog and the cross-bus safety latch.
 //! - [`edge`]: LCM message <-> core struct adapters (pure functions).
 //! - [`candump`]: frames as `candump -L` log lines, formatted without allocating.
+//! - [`pace`]: [`SyncPacer`], when each SYNC may go (grid, `--sync-on-command` window,
+//!   the minimum spacing that keeps every bus under its load ceiling).
 //!
 //! The `hil-bridge` binary is the only place that opens sockets or reads the clock.
 
@@ -12,6 +14,8 @@ pub mod bridge;
 pub mod candump;
 pub mod config;
 pub mod edge;
+pub mod pace;
 
 pub use bridge::{Bridge, Command, Event, Mode, Operator, Trip};
 pub use config::{Config, ConfigError};
+pub use pace::SyncPacer;

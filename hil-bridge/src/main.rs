@@ -5,8 +5,9 @@
 //! thread costs ~40 µs, so CPU time there is syscalls. The cycle thread owns the [`Bridge`]
 //! core, the CAN sockets, a UDP socket on the LCM group and a publish-only liblcm handle. Each
 //! cycle it:
-//! 1. sleeps to the absolute CLOCK_MONOTONIC deadline (`clock_nanosleep(TIMER_ABSTIME)`) and
-//!    reads the clock once;
+//! 1. sleeps to the absolute CLOCK_MONOTONIC time the [`SyncPacer`] gives for the next SYNC
+//!    (`clock_nanosleep(TIMER_ABSTIME)`: the deadline, never sooner than the load ceiling
+//!    allows after the last SYNC) and reads the clock once;
 //! 2. asks with one `ppoll(0)` which sockets have input, takes all pending LCM datagrams in
 //!    one `recvmmsg` (joint commands and operator requests; see [`lcm::udpm_rx`] for why
 //!    not liblcm) and the CAN frames that came while it slept;
@@ -34,7 +35,7 @@ use canopen::master::MasterEvent;
 use canopen::{Frame, Instant};
 use clap::Parser;
 use crossbeam_channel::{Receiver, Sender, bounded};
-use hil_bridge::{Bridge, Config, Event, Operator, candump, edge};
+use hil_bridge::{Bridge, Config, Event, Operator, SyncPacer, candump, edge};
 use lcm::udpm_rx::{RxCounters, UdpmRx, UdpmUrl};
 use lcmtypes::{DecodeError, Message, channels, hil};
 use std::io::Write;
@@ -72,8 +73,10 @@ struct Args {
     check: bool,
     /// While a session runs, send each SYNC as soon as the controller's command for it
     /// arrives (from as early as keeps every bus under its load ceiling, at most 300 us, to
-    /// 300 us after the period's deadline; the deadline grid follows the controller), instead of on the bridge's own grid where a command waits up to a period
-    /// for the next SYNC. Without a command in the window the SYNC goes out at its end.
+    /// 300 us after the period's deadline; the deadline grid follows the controller), instead
+    /// of on the bridge's own grid where a command waits up to a period for the next SYNC.
+    /// Without a command in the window the SYNC goes out at its end. Either way no SYNC goes
+    /// sooner than worst-case load / ceiling of a period after the last (`SyncPacer`).
     #[arg(long)]
     sync_on_command: bool,
     /// Record every CAN frame sent and received to FILE in `candump -L` format (overrides
@@ -358,24 +361,6 @@ struct CycleOpts {
     sync_on_command: bool,
 }
 
-/// `--sync-on-command`: how far before and after the deadline a command triggers the SYNC [ns].
-/// The early side is further bounded by [`sync_early_ns`].
-const SYNC_WINDOW_NS: u64 = 300_000;
-
-/// How early a SYNC on command may go [ns]. An early SYNC shortens that period, and a bus
-/// carries the configuration's worst-case bits per period in less time: at `worst_load` of the
-/// nominal period, the period may shrink to `worst_load / ceiling` of it before the bus runs
-/// above the ceiling the configuration was accepted under (measured before this bound: mean
-/// 75.8 %, max 85.4 % over a 10 s run at 74.7 % worst case and 80 % ceiling).
-fn sync_early_ns(period_ns: u64, worst_load: f64, ceiling: f64) -> u64 {
-    let slack = if worst_load > 0.0 && ceiling > 0.0 {
-        (1.0 - worst_load / ceiling).clamp(0.0, 1.0)
-    } else {
-        1.0
-    };
-    ((period_ns as f64 * slack) as u64).min(SYNC_WINDOW_NS)
-}
-
 /// Microsecond histogram up to 20 ms, preallocated.
 struct Hist {
     bins: Vec<u32>,
@@ -442,6 +427,9 @@ struct Stats {
     cmd_rtt: Hist,
     /// SYNCs sent on a command's arrival (`--sync-on-command`).
     synced_on_command: u64,
+    /// Shortest SYNC spacing allowed [us] and SYNCs it held back ([`SyncPacer`]).
+    sync_min_spacing_us: u64,
+    sync_held: u64,
 }
 
 impl std::fmt::Display for Stats {
@@ -460,6 +448,11 @@ impl std::fmt::Display for Stats {
             self.jitter.pct(0.5),
             self.jitter.pct(0.99),
             self.jitter.max
+        )?;
+        writeln!(
+            f,
+            "sync_spacing      min_us {} held {}",
+            self.sync_min_spacing_us, self.sync_held
         )?;
         writeln!(
             f,
@@ -786,6 +779,16 @@ impl Cycle {
     }
 }
 
+/// From when to when the next SYNC may go [ns]: the `--sync-on-command` window, or the
+/// grid's due time (both ends the same).
+fn sync_window(pacer: &SyncPacer, on_command: bool) -> (u64, u64) {
+    if on_command {
+        pacer.command_window()
+    } else {
+        (pacer.due(), pacer.due())
+    }
+}
+
 fn cycle_thread(
     mut bridge: Bridge,
     mut buses: Vec<CanLinux>,
@@ -807,7 +810,6 @@ fn cycle_thread(
         .worst_case_loads()
         .map(|(_, l)| l)
         .fold(0.0, f64::max);
-    let early_ns = sync_early_ns(period_ns, worst_load, bridge.config().busload_ceiling);
     let margin_ns = 50_000u64.min(period_ns / 4);
     let can_fds: Vec<RawFd> = buses.iter().map(|b| b.raw_fd()).collect();
     let mut can_poll = Poller::from_fds(&can_fds);
@@ -839,6 +841,8 @@ fn cycle_thread(
             core: Default::default(),
             cmd_rtt: Hist::new(),
             synced_on_command: 0,
+            sync_min_spacing_us: 0,
+            sync_held: 0,
         },
         tx: (0..nb)
             .map(|_| Vec::with_capacity(can_linux::BATCH))
@@ -870,7 +874,13 @@ fn cycle_thread(
     let start = Instant::from_micros(t0 / 1000);
     bridge.start(start);
     c.flush(&mut bridge, &mut buses, &mut io, start);
-    let mut deadline = t0 + period_ns;
+    let mut pacer = SyncPacer::new(
+        t0 + period_ns,
+        period_ns,
+        worst_load,
+        bridge.config().busload_ceiling,
+    );
+    c.stats.sync_min_spacing_us = pacer.min_spacing_ns() / 1000;
     let mut stopping: Option<u32> = None;
     let mut armed_once = false;
     let mut last_session = 0i64;
@@ -879,13 +889,16 @@ fn cycle_thread(
     let mut status_done = false;
     let mut t = t0;
     loop {
+        let on_command_mode = |b: &Bridge, stopping: Option<u32>| {
+            opts.sync_on_command && b.session_id() != 0 && stopping.is_none()
+        };
+        // The next SYNC no sooner than the pacer allows: on the grid, or in the window.
+        let (open, _) = sync_window(&pacer, on_command_mode(&bridge, stopping));
         // Serve the CAN sockets until this cycle's joint status is out, or until just before
-        // the deadline (boot, SDO configuration, a drive that does not answer).
+        // the next SYNC may go (boot, SDO configuration, a drive that does not answer).
         let mut wakes = 0;
-        while !status_done && t + margin_ns < deadline && wakes < 32 {
-            let ready = can_poll
-                .wait((deadline - margin_ns - t) / 1000)
-                .unwrap_or(0);
+        while !status_done && t + margin_ns < open && wakes < 32 {
+            let ready = can_poll.wait((open - margin_ns - t) / 1000).unwrap_or(0);
             if ready == 0 {
                 break;
             }
@@ -898,15 +911,16 @@ fn cycle_thread(
         }
         // A command already taken in this period (`--sync-on-command`): SYNC at once.
         let mut on_command = false;
-        if opts.sync_on_command && bridge.session_id() != 0 && stopping.is_none() {
-            // Wait for this period's command from `early_ns` before the deadline to
-            // `SYNC_WINDOW_NS` after it; each datagram costs a ppoll, a clock read and a
-            // recvmmsg.
-            clock::sleep_until_ns(deadline.saturating_sub(early_ns));
-            let end = deadline + SYNC_WINDOW_NS;
+        // Again: serving may have ended the session (a trip).
+        let command_mode = on_command_mode(&bridge, stopping);
+        let (open, close) = sync_window(&pacer, command_mode);
+        if command_mode {
+            // Wait for this period's command from the window's open to its close; each
+            // datagram costs a ppoll, a clock read and a recvmmsg.
+            clock::sleep_until_ns(open);
             t = clock::now_ns();
-            while t < end {
-                let ready = udp_poll.wait((end - t) / 1000).unwrap_or(0);
+            while t < close {
+                let ready = udp_poll.wait((close - t) / 1000).unwrap_or(0);
                 t = clock::now_ns();
                 if ready == 0 {
                     break;
@@ -918,29 +932,19 @@ fn cycle_thread(
                 }
             }
         } else {
-            clock::sleep_until_ns(deadline);
+            clock::sleep_until_ns(open);
             t = clock::now_ns();
         }
         let now = Instant::from_micros(t / 1000);
         // SYNC jitter: lateness against the deadline; a SYNC on command is off its deadline
         // by as much before or after, and the grid then follows the controller from it.
-        let late = if on_command {
-            c.stats.synced_on_command += 1;
-            let off = t.abs_diff(deadline);
-            deadline = t;
-            off
-        } else {
-            t.saturating_sub(deadline)
-        };
-        c.stats.jitter.add(late / 1000);
-        if late >= period_ns {
-            // Skip the lost slots instead of bursting SYNCs to catch up.
-            let lost = late / period_ns;
-            c.stats.missed += lost;
-            c.overruns += lost;
-            deadline += lost * period_ns;
-        }
-        deadline += period_ns;
+        c.stats.synced_on_command += on_command as u64;
+        let timing = pacer.on_sync(t, on_command);
+        c.stats.jitter.add(timing.off_ns / 1000);
+        // Lost slots are skipped, not caught up in a burst of SYNCs.
+        c.stats.missed += timing.missed;
+        c.overruns += timing.missed;
+        c.stats.sync_held = pacer.held();
         // What came in while asleep: late TPDOs of the cycle that ends now, heartbeats,
         // commands. One ppoll says which sockets to read.
         let ready = all_poll.wait(0).unwrap_or(u64::MAX);
@@ -1013,20 +1017,6 @@ fn cycle_thread(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn an_early_sync_never_takes_a_bus_over_its_ceiling() {
-        // The shipped two-bus layout: 74.7 % worst case at 1 ms, ceiling 80 %: 66 us early.
-        let e = sync_early_ns(1_000_000, 0.747, 0.8);
-        assert_eq!(e, 66_250);
-        // The load over the shortest period that allows stays at the ceiling.
-        let shortest = (1_000_000 - e) as f64;
-        assert!((0.747 * 1e6 / shortest - 0.8).abs() < 1e-6);
-        // A light bus gets the whole window; a bus at its ceiling none.
-        assert_eq!(sync_early_ns(1_000_000, 0.2, 0.8), SYNC_WINDOW_NS);
-        assert_eq!(sync_early_ns(1_000_000, 0.8, 0.8), 0);
-        assert_eq!(sync_early_ns(1_000_000, 0.9, 0.8), 0);
-    }
 
     #[test]
     fn candump_chunks_rotate_and_every_line_reaches_the_file() {

@@ -76,6 +76,8 @@ pub struct Sim {
     pub statuses: Vec<JointStatus>,
     /// Every frame the bridge sent: (time, bus, frame).
     pub sent: Vec<(Instant, usize, Frame)>,
+    /// Every frame the drives sent: (time, bus, frame).
+    pub from_drives: Vec<(Instant, usize, Frame)>,
     pub seq: i64,
     /// The torque `run_ms` commands each cycle (None: no command, the watchdog runs).
     pub tau: Option<Vec<f64>>,
@@ -124,6 +126,7 @@ impl Sim {
             events: Vec::new(),
             statuses: Vec::new(),
             sent: Vec::new(),
+            from_drives: Vec::new(),
             seq: 0,
             tau: None,
         }
@@ -139,6 +142,7 @@ impl Sim {
             }
             for j in &mut self.joints {
                 while let Some(f) = j.drive.poll_transmit() {
+                    self.from_drives.push((self.now, j.bus, f));
                     let _ = j.port.send(&f);
                     moved = true;
                 }
@@ -178,7 +182,8 @@ impl Sim {
         t
     }
 
-    fn run_timers_until(&mut self, until: Instant) {
+    /// Runs the bridge's and the drives' timers due up to `until`, then sets `now` to it.
+    pub fn run_timers_until(&mut self, until: Instant) {
         while let Some(t) = self.next_deadline() {
             if t > until {
                 break;
