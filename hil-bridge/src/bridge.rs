@@ -240,6 +240,8 @@ pub struct BusReport {
     pub rx_frames: u64,
     pub tx_frames: u64,
     pub error_frames: u64,
+    /// Frames the master's queue dropped plus frames the adapter could not send
+    /// ([`Bridge::handle_unsent`]).
     pub tx_dropped: u64,
     pub faulted: bool,
 }
@@ -263,6 +265,8 @@ struct BusCtx {
     joint_of: Vec<usize>,
     /// Bus time used in this status window, s.
     busy_s: f64,
+    /// Frames given to the adapter that it could not send.
+    unsent: u64,
     report: BusReport,
 }
 
@@ -404,6 +408,7 @@ impl Bridge {
                 rate,
                 joint_of: std::mem::take(&mut joint_of[b]),
                 busy_s: 0.0,
+                unsent: 0,
                 report: BusReport {
                     name: bc.name.clone(),
                     interface: bc.interface.clone(),
@@ -596,6 +601,18 @@ impl Bridge {
         self.drain_masters(now);
     }
 
+    /// A frame [`poll_transmit`](Self::poll_transmit) gave for bus `bus` that the adapter
+    /// could not send (a full queue, a write error, bus-off): it never used the bus, so its bus
+    /// time and its count are taken back, and it counts as dropped. Call it before the next
+    /// [`poll_bridge_status`](Self::poll_bridge_status), as the send that failed is.
+    pub fn handle_unsent(&mut self, bus: usize, f: &Frame) {
+        if let Some(b) = self.buses.get_mut(bus) {
+            b.report.tx_frames = b.report.tx_frames.saturating_sub(1);
+            b.busy_s = (b.busy_s - frame_time_s(b.rate, f.len(), f.is_fd())).max(0.0);
+            b.unsent += 1;
+        }
+    }
+
     /// The adapter found bus `bus` unusable (bus-off, persistent write errors): stop all.
     pub fn handle_bus_fault(&mut self, now: Instant, bus: usize) {
         if let Some(b) = self.buses.get_mut(bus) {
@@ -734,7 +751,7 @@ impl Bridge {
         }
         for (b, out) in self.buses.iter_mut().zip(r.buses.iter_mut()) {
             b.report.measured_load = b.busy_s / window;
-            b.report.tx_dropped = b.master.tx_dropped();
+            b.report.tx_dropped = b.master.tx_dropped() + b.unsent;
             b.busy_s = 0.0;
             // Field by field: a derived `clone_from` would reallocate the names.
             let src = &b.report;

@@ -622,17 +622,24 @@ impl Cycle {
         if self.tx[b].is_empty() {
             return;
         }
-        match buses[b].send_batch(&self.tx[b]) {
-            Ok(n) => {
-                if let Some(d) = &mut io.dump {
-                    for f in &self.tx[b][..n] {
-                        d.record(now.as_micros(), b, f);
-                    }
-                }
+        let sent = match buses[b].send_batch(&self.tx[b]) {
+            Ok(n) => n,
+            Err(BusError::BusOff) => {
+                bridge.handle_bus_fault(now, b);
+                0
             }
-            Err(BusError::BusOff) => bridge.handle_bus_fault(now, b),
-            // Counted by the adapter (tx_would_block / tx_errors); the next cycle resends.
-            Err(_) => {}
+            // Counted by the adapter too (tx_would_block / tx_errors).
+            Err(_) => 0,
+        };
+        if let Some(d) = &mut io.dump {
+            for f in &self.tx[b][..sent] {
+                d.record(now.as_micros(), b, f);
+            }
+        }
+        // Not resent (the next cycle has its own RPDOs and SYNC); the core takes back their
+        // bus time, so the measured load counts only frames that went out.
+        for f in &self.tx[b][sent..] {
+            bridge.handle_unsent(b, f);
         }
         self.tx[b].clear();
     }

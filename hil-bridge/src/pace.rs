@@ -11,7 +11,7 @@
 //! every SYNC waits at least [`SyncPacer::min_spacing_ns`] after the last, on the grid and on
 //! command; the grid then recovers by the slack per cycle (66 µs at 74.7 % and 80 %).
 
-/// The most a SYNC on command may go before or after its deadline [ns].
+/// The most a SYNC on command may go before or after its deadline (ns).
 pub const SYNC_WINDOW_NS: u64 = 300_000;
 
 /// The SYNC schedule of one bridge: a deadline grid of `period_ns`, the `--sync-on-command`
@@ -29,7 +29,7 @@ pub struct SyncPacer {
 /// What [`SyncPacer::on_sync`] found about one SYNC.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SyncTiming {
-    /// Off its deadline [ns]: lateness on the grid; before or after it on command.
+    /// Off its deadline (ns): lateness on the grid; before or after it on command.
     pub off_ns: u64,
     /// Whole periods lost to a late wake-up (skipped, not caught up).
     pub missed: u64,
@@ -57,12 +57,12 @@ impl SyncPacer {
         }
     }
 
-    /// The shortest time between two SYNCs [ns]: `worst_load / ceiling` of a period.
+    /// The shortest time between two SYNCs (ns): `worst_load / ceiling` of a period.
     pub fn min_spacing_ns(&self) -> u64 {
         self.min_spacing_ns
     }
 
-    /// How far before its deadline a SYNC on command may go [ns].
+    /// How far before its deadline a SYNC on command may go (ns).
     pub fn early_ns(&self) -> u64 {
         self.early_ns
     }
@@ -72,24 +72,24 @@ impl SyncPacer {
         self.held
     }
 
-    /// The current deadline [ns].
+    /// The current deadline (ns).
     pub fn deadline(&self) -> u64 {
         self.deadline
     }
 
-    /// The earliest instant the next SYNC may go at all [ns].
+    /// The earliest instant the next SYNC may go at all (ns).
     fn not_before(&self) -> u64 {
         self.last_sync.map_or(0, |t| t + self.min_spacing_ns)
     }
 
-    /// When the next SYNC goes on the bridge's own grid [ns]: its deadline, or later when the
+    /// When the next SYNC goes on the bridge's own grid (ns): its deadline, or later when the
     /// last SYNC was so late that the minimum spacing ends after it.
     pub fn due(&self) -> u64 {
         self.deadline.max(self.not_before())
     }
 
     /// `--sync-on-command`: from when a command sends the next SYNC and when the SYNC goes
-    /// without one [ns] (`early_ns` before to [`SYNC_WINDOW_NS`] after the deadline, both
+    /// without one (ns) (`early_ns` before to [`SYNC_WINDOW_NS`] after the deadline, both
     /// no sooner than the minimum spacing allows).
     pub fn command_window(&self) -> (u64, u64) {
         let open = self
@@ -99,7 +99,7 @@ impl SyncPacer {
         (open, (self.deadline + SYNC_WINDOW_NS).max(open))
     }
 
-    /// A SYNC went at `t` [ns], `on_command` if a command sent it. On command the grid
+    /// A SYNC went at `t` (ns), `on_command` if a command sent it. On command the grid
     /// follows the SYNC; a wake-up late by whole periods skips them instead of bursting.
     pub fn on_sync(&mut self, t: u64, on_command: bool) -> SyncTiming {
         let allowed = if on_command {

@@ -722,6 +722,31 @@ fn bridge_status_reports_loads_heartbeats_and_counters() {
 }
 
 #[test]
+fn frames_the_adapter_could_not_send_use_no_bus_time_and_count_as_dropped() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.1; 4]);
+    sim.run_ms(200);
+    let _ = sim.bridge.poll_bridge_status(sim.now);
+    // Bus b's adapter refuses every RPDO1 of node 2 (a full queue) for one 100 ms window.
+    sim.unsendable = Some((1, 0x202));
+    sim.run_ms(100);
+    let r = sim.bridge.poll_bridge_status(sim.now).expect("due").clone();
+    let (a, b) = (&r.buses[0], &r.buses[1]);
+    assert!((a.measured_load - a.worst_case_load).abs() < 0.01, "{a:?}");
+    // 100 RPDOs of 4 bytes (95 bit times each) never went out: 9.5 ms of 100 ms.
+    let rpdo_s = canopen::busload::frame_time_s(canopen::busload::Bitrate::CLASSIC_1M, 4, false);
+    assert_eq!(rpdo_s, 95e-6);
+    let want = b.worst_case_load - 100.0 * rpdo_s / 0.1;
+    assert!((b.measured_load - want).abs() < 0.01, "{b:?}, want {want}");
+    assert_eq!(b.tx_dropped, 100, "{b:?}");
+    assert_eq!(a.tx_dropped, 0, "{a:?}");
+    // Counted frames are frames on the bus.
+    let on_bus = sim.sent.iter().filter(|(_, bus, _)| *bus == 1).count() as u64;
+    assert_eq!(b.tx_frames, on_bus);
+}
+
+#[test]
 fn shipped_configs_load_and_fit_the_ceiling() {
     for (file, buses, joints) in [("bridge.toml", 2, 6), ("bridge-planar2dof.toml", 1, 2)] {
         let path = format!("{}/{file}", env!("CARGO_MANIFEST_DIR"));

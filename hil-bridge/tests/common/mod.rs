@@ -78,6 +78,8 @@ pub struct Sim {
     pub sent: Vec<(Instant, usize, Frame)>,
     /// Every frame the drives sent: (time, bus, frame).
     pub from_drives: Vec<(Instant, usize, Frame)>,
+    /// (bus, CAN id) whose frames the adapter refuses (reported with `handle_unsent`).
+    pub unsendable: Option<(usize, u16)>,
     pub seq: i64,
     /// The torque `run_ms` commands each cycle (None: no command, the watchdog runs).
     pub tau: Option<Vec<f64>>,
@@ -127,6 +129,7 @@ impl Sim {
             statuses: Vec::new(),
             sent: Vec::new(),
             from_drives: Vec::new(),
+            unsendable: None,
             seq: 0,
             tau: None,
         }
@@ -136,6 +139,10 @@ impl Sim {
         loop {
             let mut moved = false;
             while let Some((b, f)) = self.bridge.poll_transmit() {
+                if self.unsendable == Some((b, f.id())) {
+                    self.bridge.handle_unsent(b, &f);
+                    continue;
+                }
                 self.sent.push((self.now, b, f));
                 let _ = self.ports[b].send(&f);
                 moved = true;
