@@ -24,7 +24,7 @@ use crate::kvs::optimal::{
 use crate::rdc::{Rdc, RdcConfig, RdcInputs, RdcOutputs};
 use crate::vsdc::{
     CameraMeasurement, MeasurementOutcome, PredictedPoint, TargetEstimate, Vsdc, VsdcConfig,
-    VsdcInputs,
+    VsdcCounters, VsdcInputs,
 };
 
 /// Which KVS law generates the J1-J3 reference.
@@ -246,6 +246,12 @@ impl Controller {
 
     pub fn rdc(&self) -> &Rdc {
         &self.rdc
+    }
+
+    /// The target estimator's counters (fused, invalid, gated, re-acquired frames, ...): how
+    /// many frames the estimate really used, which `camera_used` at the edge does not say.
+    pub fn vsdc_counters(&self) -> VsdcCounters {
+        self.vsdc.counters()
     }
 
     pub fn optimal_counters(&self) -> Option<OptimalKvsCounters> {

@@ -238,6 +238,8 @@ pub struct VsdcCounters {
     pub gated: u64,
     /// Online omega fits accepted (summed over the axes).
     pub omega_fits: u64,
+    /// Valid frames that restarted the track (none fused for longer than `blind_after`).
+    pub reacquired: u64,
 }
 
 /// Position and velocity of the target at one future control step.
@@ -379,14 +381,40 @@ impl Vsdc {
         Matrix3::from_diagonal(&Vector3::new(s[0] * s[0], s[1] * s[1], s[2] * s[2]))
     }
 
+    /// One control step of the model from slot `s`. A slot more than `blind_after` past the
+    /// last fused capture holds the target where it was instead of extrapolating: the
+    /// constant-acceleration mean keeps its position with zero velocity and acceleration (its
+    /// prediction grows as a t^2 / 2 without bound: 2.9 km after 54 s of an out-of-view target
+    /// in the hil bench of 2026-12-13), and the orientation stops turning; the oscillator's swing is
+    /// bounded (zeta >= 0) and goes on. Past `stop_after` (the track is lost) the position
+    /// variance is capped at the initial one, so `position_sigma` says "somewhere near", not
+    /// kilometres. The covariance still grows meanwhile, so the gate opens for the target's
+    /// return.
     fn propagate(&self, s: &Slot) -> Slot {
         let mut n = *s;
+        let since = s.utime - self.last_fused_capture_us;
+        let blind = self.initialised && since as f64 * 1e-6 > self.cfg.blind_after;
+        let lost = self.initialised && since as f64 * 1e-6 > self.cfg.stop_after;
+        let hold = blind && matches!(self.cfg.model, MotionModel::ConstantAcceleration { .. });
+        let init = self.initial_cov();
         for k in 0..3 {
             let m = &self.axes[k];
-            n.x[k] = m.f * s.x[k];
+            n.x[k] = if hold {
+                Vector3::new(s.x[k][0], 0.0, 0.0)
+            } else {
+                m.f * s.x[k]
+            };
             n.p[k] = m.f * s.p[k] * m.f.transpose() + m.q;
+            let pos_var = |p: &Matrix3<f64>| (m.h_pos * p * m.h_pos.transpose())[0];
+            if lost && pos_var(&n.p[k]) > pos_var(&init) {
+                n.p[k] = init;
+            }
         }
-        n.rot = UnitQuaternion::from_scaled_axis(s.omega * self.cfg.dt) * s.rot;
+        if blind {
+            n.omega = Vector3::zeros();
+        } else {
+            n.rot = UnitQuaternion::from_scaled_axis(s.omega * self.cfg.dt) * s.rot;
+        }
         n.utime = s.utime + self.dt_us();
         n
     }
@@ -474,7 +502,22 @@ impl Vsdc {
         };
         let r = sigma * sigma;
         let mut upd = slot;
-        if !self.initialised {
+        // A valid frame after more than `blind_after` without a fused one restarts the track
+        // from it, as the first fix does: the held estimate says little, and its covariance
+        // (grown from a few mm) would gate the target's return. Frames gated for that long
+        // restart it too: in the hil bench of 2026-12-13 one frame placed ~45 ms late by a guest
+        // stall took the y velocity from 0.69 to 0.05 m/s, and the next frames, 10 sigma off
+        // that, were all refused until the target left the camera's view.
+        let lost = self.initialised
+            && (m.capture_us - self.last_fused_capture_us) as f64 * 1e-6 > self.cfg.blind_after;
+        if lost {
+            self.counters.reacquired += 1;
+            if let Some(fit) = self.omega_fit.as_mut() {
+                // The fit assumes evenly spaced frames: start its window again.
+                fit.clear();
+            }
+        }
+        if !self.initialised || lost {
             // First fix: put the position where it was seen, keep the broad prior elsewhere.
             let cov = self.initial_cov();
             for k in 0..3 {
@@ -520,11 +563,12 @@ impl Vsdc {
             }
         }
         self.ring[i] = upd;
-        // A new omega applies from the capture time on, so it is in place before re-propagating.
+        // A new omega applies from the capture time on, so it is in place before re-propagating;
+        // so is the fused time, which decides whether a re-propagated step holds (`propagate`).
         self.refit_omega(m.capture_us, &z.coords);
-        self.repropagate_from(back);
         self.initialised = true;
         self.last_fused_capture_us = self.last_fused_capture_us.max(m.capture_us);
+        self.repropagate_from(back);
         MeasurementOutcome::Fused
     }
 

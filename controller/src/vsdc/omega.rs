@@ -68,6 +68,12 @@ impl OmegaFit {
         self.len += 1;
     }
 
+    /// Empties the window (a gap in the frames); the counters stay.
+    pub fn clear(&mut self) {
+        self.start = 0;
+        self.len = 0;
+    }
+
     /// True once the window is full.
     pub fn ready(&self) -> bool {
         self.len == self.window

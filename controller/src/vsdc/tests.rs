@@ -524,3 +524,168 @@ fn oscillator_with_online_omega_predicts_the_vision_period_best() {
     assert!(known.horizon_rms_mm < ca.horizon_rms_mm);
     assert!(fitted.horizon_rms_mm < ca.horizon_rms_mm);
 }
+
+/// The bench's target (truth in run 20261213-184733): y swings +-0.22 m at 0.5 Hz around
+/// x = 1.25 m, z on a 1 m pendulum's arc; undamped over the minute.
+fn bench_swing(t: f64) -> Vector3<f64> {
+    let y = 0.22 * (std::f64::consts::PI * t).cos();
+    Vector3::new(1.25, y, 2.4 - (1.0 - y * y).sqrt())
+}
+
+/// What one run of [`lost_target_run`] saw.
+struct LostRun {
+    /// Largest distance of the estimate from the last fused frame while the target was out of
+    /// view [m].
+    max_drift_m: f64,
+    /// Largest position sigma while out of view [m].
+    max_sigma_m: f64,
+    /// Estimate error at 100 ms and at 1 s after the frames came back [mm].
+    err_100ms_mm: f64,
+    err_1s_mm: f64,
+    stop_approaching_after_return: bool,
+    counters: VsdcCounters,
+}
+
+/// The hil bench run 20261213-184733 (default VSDC: constant acceleration, 30 Hz, 33 ms
+/// latency): frames fused until 6.25 s, then the target out of the camera's view (every frame
+/// `valid = false`) until 60 s, with the guest's ~45 ms whole-process stall once a second (no
+/// control step; the frames that arrived meanwhile come with the next step). Here the frames
+/// come back at 60 s.
+fn lost_target_run() -> LostRun {
+    let mut v = Vsdc::new(VsdcConfig::default()).unwrap();
+    let mut est = TargetEstimate::default();
+    let mut pending: VecDeque<(i64, CameraMeasurement)> = VecDeque::new();
+    let (lost_at, back_at, end) = (6_300_000i64, 60_000_000i64, 61_000_000i64);
+    let mut last_fused = Vector3::zeros();
+    let mut run = LostRun {
+        max_drift_m: 0.0,
+        max_sigma_m: 0.0,
+        err_100ms_mm: f64::NAN,
+        err_1s_mm: f64::NAN,
+        stop_approaching_after_return: true,
+        counters: VsdcCounters::default(),
+    };
+    let mut k = 0i64;
+    while k * DT_US < end {
+        let now = k * DT_US;
+        let t = now as f64 * 1e-6;
+        if (k * 30) % 1000 < 30 {
+            let valid = !(lost_at..back_at).contains(&now);
+            pending.push_back((
+                now + LATENCY_US,
+                CameraMeasurement {
+                    capture_us: now,
+                    valid,
+                    position: if valid {
+                        bench_swing(t)
+                    } else {
+                        Vector3::zeros()
+                    },
+                    orientation: None,
+                    position_sigma: 0.001,
+                },
+            ));
+        }
+        k += 1;
+        // A 45 ms stall at each whole second: these steps never run.
+        if now % 1_000_000 < 45_000 && now > 1_000_000 {
+            continue;
+        }
+        let measurement = match pending.front() {
+            Some((a, _)) if *a <= now => pending.pop_front().map(|(_, m)| m),
+            _ => None,
+        };
+        v.step(
+            now,
+            &VsdcInputs {
+                camera_pose: Isometry3::identity(),
+                measurement,
+            },
+            &mut est,
+        );
+        if est.outcome == MeasurementOutcome::Fused {
+            last_fused = est.position;
+        }
+        if (lost_at + LATENCY_US..back_at).contains(&now) {
+            run.max_drift_m = run.max_drift_m.max((est.position - last_fused).norm());
+            run.max_sigma_m = run.max_sigma_m.max(est.position_variance.max().sqrt());
+        }
+        let e = (est.position - bench_swing(t)).norm() * 1e3;
+        if now == back_at + LATENCY_US + 100_000 {
+            run.err_100ms_mm = e;
+        }
+        if now == back_at + 1_000_000 - DT_US {
+            run.err_1s_mm = e;
+            run.stop_approaching_after_return = est.stop_approaching;
+        }
+    }
+    run.counters = v.counters();
+    run
+}
+
+#[test]
+fn a_lost_target_is_held_not_extrapolated_and_reacquired() {
+    let r = lost_target_run();
+    eprintln!(
+        "drift {:.3} m, sigma {:.3} m, back: {:.1} mm at 100 ms, {:.1} mm at 1 s, {:?}",
+        r.max_drift_m, r.max_sigma_m, r.err_100ms_mm, r.err_1s_mm, r.counters
+    );
+    // Before the hold the constant-acceleration model extrapolated the last fused acceleration
+    // for 54 s: drift 2.77 km, sigma 4.75 km (the bench: 2.3 km RMS). With it: 45 mm, 0.5 m.
+    assert!(r.max_drift_m < 0.1, "drift {} m", r.max_drift_m);
+    assert!(r.max_sigma_m <= 0.5, "sigma {} m", r.max_sigma_m);
+    assert!(
+        r.err_100ms_mm < 20.0,
+        "error 100 ms after return {} mm",
+        r.err_100ms_mm
+    );
+    assert!(
+        r.err_1s_mm < 10.0,
+        "error 1 s after return {} mm",
+        r.err_1s_mm
+    );
+    assert!(!r.stop_approaching_after_return);
+    assert_eq!(r.counters.reacquired, 1, "{:?}", r.counters);
+}
+
+/// Frames the gate refuses for longer than `blind_after` restart the track instead of locking
+/// it out: a still target that jumps 0.3 m in y (a wrong fix, a new detection, a frame stamped
+/// far off). Without the restart every frame was gated until the covariance had grown to the
+/// jump / sqrt(gate_nis), 0.47 s later, while the estimate stayed on the old place.
+#[test]
+fn a_gated_out_track_restarts_from_the_frames() {
+    let mut v = Vsdc::new(VsdcConfig::default()).unwrap();
+    let mut est = TargetEstimate::default();
+    let (a, b) = (Vector3::new(1.0, 0.0, 0.5), Vector3::new(1.0, 0.3, 0.5));
+    let jump = 1_000_000i64;
+    let mut err_at = |v: &mut Vsdc, until: i64| {
+        let mut last = f64::NAN;
+        for k in 0..until / DT_US {
+            let now = k * DT_US;
+            let cap = now - LATENCY_US;
+            let m = (k % 33 == 0 && cap >= 0).then_some(CameraMeasurement {
+                capture_us: cap,
+                valid: true,
+                position: if cap < jump { a } else { b },
+                orientation: None,
+                position_sigma: 0.001,
+            });
+            v.step(
+                now,
+                &VsdcInputs {
+                    camera_pose: Isometry3::identity(),
+                    measurement: m,
+                },
+                &mut est,
+            );
+            last = (est.position - b).norm();
+        }
+        last
+    };
+    // 200 ms after the jump was captured: the frames at +0, +33 and +66 ms are gated, the one
+    // captured 100+ ms after the last fused frame restarts the track.
+    let e = err_at(&mut v, jump + LATENCY_US + 200_000);
+    let c = v.counters();
+    assert!(e < 0.002, "{e} m from the new place, {c:?}");
+    assert_eq!((c.reacquired, c.gated), (1, 3), "{c:?}");
+}
