@@ -505,9 +505,11 @@ impl Vsdc {
         // A valid frame after more than `blind_after` without a fused one restarts the track
         // from it, as the first fix does: the held estimate says little, and its covariance
         // (grown from a few mm) would gate the target's return. Frames gated for that long
-        // restart it too: in the hil bench of 2026-12-13 one frame placed ~45 ms late by a guest
-        // stall took the y velocity from 0.69 to 0.05 m/s, and the next frames, 10 sigma off
-        // that, were all refused until the target left the camera's view.
+        // restart it too. In the hil bench of 2026-12-13 a ~45 ms guest freeze stopped the
+        // simulated plant while the host clock its stamps use ran on: the frames after it showed
+        // the target 43.5 ms (29 mm at 0.66 m/s) behind their stamps, the first one fused took
+        // the y velocity from 0.69 to 0.05 m/s, and the next ones, 10 sigma off that, were all
+        // refused until the target left the camera's view.
         let lost = self.initialised
             && (m.capture_us - self.last_fused_capture_us) as f64 * 1e-6 > self.cfg.blind_after;
         if lost {
