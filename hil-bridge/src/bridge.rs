@@ -235,8 +235,17 @@ pub struct BusReport {
     pub interface: String,
     /// Worst-case load of the configured cyclic traffic (what the ceiling was checked on).
     pub worst_case_load: f64,
-    /// Bus time of the frames sent and received in the last status window, fraction.
+    /// Bus time of the frames sent and received in the last status window, fraction, as a
+    /// bus of this bit rate carries them: one frame after another, so never above 1.0. (vcan
+    /// has no bit rate: frames there can come faster than a real bus carries them, e.g. a
+    /// virtual drive answering a backlog of SYNCs at once; what does not fit in the window
+    /// counts in the next one, and [`max_backlog_us`](Self::max_backlog_us) says how long
+    /// frames would have queued.)
     pub measured_load: f64,
+    /// Longest a frame of the last status window waited for the modelled bus, µs: a few
+    /// hundred while a cycle's frames, sent in one batch, wait for each other; above a cycle,
+    /// the traffic offered exceeded the bit rate.
+    pub max_backlog_us: u64,
     pub rx_frames: u64,
     pub tx_frames: u64,
     pub error_frames: u64,
@@ -263,11 +272,28 @@ struct BusCtx {
     rate: Bitrate,
     /// Joint index of each drive of this bus's master.
     joint_of: Vec<usize>,
-    /// Bus time used in this status window, s.
+    /// Bus time of the frames of this status window, plus what the last window carried over, s.
     busy_s: f64,
+    /// When the modelled bus is done with the frames so far, µs (frames queue behind it).
+    free_at_us: f64,
+    /// Longest wait for the modelled bus in this window, µs.
+    backlog_us: f64,
     /// Frames given to the adapter that it could not send.
     unsent: u64,
     report: BusReport,
+}
+
+impl BusCtx {
+    /// A frame at `now` on the modelled bus: it starts when the bus is free (a real bus
+    /// queues it in the controller), then holds the bus for its worst-case time.
+    fn occupy(&mut self, now: Instant, f: &Frame) {
+        let t = frame_time_s(self.rate, f.len(), f.is_fd());
+        let at = now.as_micros() as f64;
+        let start = self.free_at_us.max(at);
+        self.backlog_us = self.backlog_us.max(start - at);
+        self.free_at_us = start + t * 1e6;
+        self.busy_s += t;
+    }
 }
 
 struct JointCtx {
@@ -313,6 +339,8 @@ pub struct Bridge {
     status_ready: bool,
     report: BridgeStatus,
     next_report: Option<Instant>,
+    /// `now` of the latest input: frames polled after it leave then.
+    input_at: Instant,
     window_start: Instant,
     tx_rr: usize,
     counters: Counters,
@@ -408,6 +436,8 @@ impl Bridge {
                 rate,
                 joint_of: std::mem::take(&mut joint_of[b]),
                 busy_s: 0.0,
+                free_at_us: 0.0,
+                backlog_us: 0.0,
                 unsent: 0,
                 report: BusReport {
                     name: bc.name.clone(),
@@ -454,6 +484,7 @@ impl Bridge {
             report,
             next_report: None,
             window_start: Instant::ZERO,
+            input_at: Instant::ZERO,
             tx_rr: 0,
             counters: Counters::default(),
             events: VecDeque::with_capacity(EVENTS),
@@ -464,6 +495,7 @@ impl Bridge {
 
     /// Resets every node on every bus and starts the boot and SDO configuration.
     pub fn start(&mut self, now: Instant) {
+        self.input_at = now;
         for b in &mut self.buses {
             b.master.start(now);
         }
@@ -476,6 +508,7 @@ impl Bridge {
     /// refused while a stop is latched or a drive is not ready. Returns the session id (0 for
     /// the other commands).
     pub fn handle_operator(&mut self, now: Instant, op: Operator) -> Result<i64, OperatorRefused> {
+        self.input_at = now;
         match op {
             Operator::Arm => {
                 if let Some(t) = self.latched {
@@ -536,6 +569,7 @@ impl Bridge {
     /// torque refuses the whole command and zeroes every joint; |torque| above a joint's
     /// `max_torque_nm` is clamped. Applied from the next [`cycle`](Self::cycle).
     pub fn handle_command(&mut self, now: Instant, c: &Command<'_>) -> Result<(), CommandRefused> {
+        self.input_at = now;
         let r = self.check_command(c);
         if let Err(e) = r {
             match e {
@@ -588,6 +622,7 @@ impl Bridge {
 
     /// A frame received on bus `bus`.
     pub fn handle_frame(&mut self, now: Instant, bus: usize, f: &Frame) {
+        self.input_at = now;
         let Some(b) = self.buses.get_mut(bus) else {
             return;
         };
@@ -595,7 +630,7 @@ impl Bridge {
             b.report.error_frames += 1;
         } else {
             b.report.rx_frames += 1;
-            b.busy_s += frame_time_s(b.rate, f.len(), f.is_fd());
+            b.occupy(now, f);
         }
         b.master.handle_frame(now, f);
         self.drain_masters(now);
@@ -608,13 +643,16 @@ impl Bridge {
     pub fn handle_unsent(&mut self, bus: usize, f: &Frame) {
         if let Some(b) = self.buses.get_mut(bus) {
             b.report.tx_frames = b.report.tx_frames.saturating_sub(1);
-            b.busy_s = (b.busy_s - frame_time_s(b.rate, f.len(), f.is_fd())).max(0.0);
+            let t = frame_time_s(b.rate, f.len(), f.is_fd());
+            b.busy_s = (b.busy_s - t).max(0.0);
+            b.free_at_us -= t * 1e6;
             b.unsent += 1;
         }
     }
 
     /// The adapter found bus `bus` unusable (bus-off, persistent write errors): stop all.
     pub fn handle_bus_fault(&mut self, now: Instant, bus: usize) {
+        self.input_at = now;
         if let Some(b) = self.buses.get_mut(bus) {
             b.report.faulted = true;
             self.trip(now, Trip::BusFault { bus });
@@ -623,6 +661,7 @@ impl Bridge {
 
     /// Boot, SDO and heartbeat timeouts of the masters.
     pub fn handle_timeout(&mut self, now: Instant) {
+        self.input_at = now;
         for b in &mut self.buses {
             b.master.handle_timeout(now);
         }
@@ -640,6 +679,7 @@ impl Bridge {
     /// One control cycle: the last cycle closed on every bus (feedback loss), the command
     /// watchdog, then RPDOs and SYNC on every bus.
     pub fn cycle(&mut self, now: Instant) {
+        self.input_at = now;
         if self.status_pending {
             // Some TPDO of the last cycle never came: publish what we have.
             self.finish_status();
@@ -750,13 +790,18 @@ impl Bridge {
             };
         }
         for (b, out) in self.buses.iter_mut().zip(r.buses.iter_mut()) {
-            b.report.measured_load = b.busy_s / window;
+            // Frames the modelled bus has not finished by now belong to the next window.
+            let carry = ((b.free_at_us - now.as_micros() as f64) * 1e-6).clamp(0.0, b.busy_s);
+            b.report.measured_load = (b.busy_s - carry) / window;
+            b.report.max_backlog_us = b.backlog_us as u64;
             b.report.tx_dropped = b.master.tx_dropped() + b.unsent;
-            b.busy_s = 0.0;
+            b.busy_s = carry;
+            b.backlog_us = 0.0;
             // Field by field: a derived `clone_from` would reallocate the names.
             let src = &b.report;
             out.worst_case_load = src.worst_case_load;
             out.measured_load = src.measured_load;
+            out.max_backlog_us = src.max_backlog_us;
             out.rx_frames = src.rx_frames;
             out.tx_frames = src.tx_frames;
             out.error_frames = src.error_frames;
@@ -882,7 +927,7 @@ impl Bridge {
     fn on_transmit(&mut self, bus: usize, f: &Frame) {
         let b = &mut self.buses[bus];
         b.report.tx_frames += 1;
-        b.busy_s += frame_time_s(b.rate, f.len(), f.is_fd());
+        b.occupy(self.input_at, f);
         if let CobKind::Rpdo(1, node) = classify(f.id()) {
             let ji = self.node_joint[bus][node as usize & 0x7F];
             if let (Some(j), Some(r)) = (self.joints.get_mut(ji as usize), Rpdo1::decode(f.data()))

@@ -410,6 +410,9 @@ struct Stats {
     reports: u64,
     /// Sum of each bus's measured load over the status windows.
     load_sum: Vec<f64>,
+    /// Each bus's highest window load and longest backlog [us] (`BusReport::max_backlog_us`).
+    load_max: Vec<f64>,
+    backlog_max: Vec<u64>,
     /// (bus, worst case, mean measured).
     loads: Vec<(String, f64, f64)>,
     /// The LCM receive socket's counters (datagrams, fragments, bad, kernel overflow).
@@ -476,12 +479,15 @@ impl std::fmt::Display for Stats {
             self.statuses_armed,
             self.fresh_armed as f64 / self.statuses_armed.max(1) as f64
         )?;
-        for (name, worst, measured) in &self.loads {
+        for (i, (name, worst, measured)) in self.loads.iter().enumerate() {
             writeln!(
                 f,
-                "bus {name:<12} worst-case load {:.1} %  measured {:.1} %",
+                "bus {name:<12} worst-case load {:.1} %  measured {:.1} %  window max {:.1} %  \
+                 backlog max {} us",
                 worst * 100.0,
-                measured * 100.0
+                measured * 100.0,
+                self.load_max.get(i).unwrap_or(&0.0) * 100.0,
+                self.backlog_max.get(i).unwrap_or(&0)
             )?;
         }
         writeln!(
@@ -683,8 +689,10 @@ impl Cycle {
         }
         if let Some(r) = bridge.poll_bridge_status(now) {
             self.stats.reports += 1;
-            for (sum, b) in self.stats.load_sum.iter_mut().zip(&r.buses) {
-                *sum += b.measured_load;
+            for (i, b) in r.buses.iter().enumerate() {
+                self.stats.load_sum[i] += b.measured_load;
+                self.stats.load_max[i] = self.stats.load_max[i].max(b.measured_load);
+                self.stats.backlog_max[i] = self.stats.backlog_max[i].max(b.max_backlog_us);
             }
             if self.stats.loads.is_empty() {
                 // Once, at the first report (names are needed only for the exit table).
@@ -839,6 +847,8 @@ fn cycle_thread(
             fresh_armed: 0,
             reports: 0,
             load_sum: vec![0.0; nb],
+            load_max: vec![0.0; nb],
+            backlog_max: vec![0; nb],
             loads: Vec::with_capacity(nb),
             lcm_rx: RxCounters::default(),
             lcm_commands: 0,

@@ -747,6 +747,54 @@ fn frames_the_adapter_could_not_send_use_no_bus_time_and_count_as_dropped() {
 }
 
 #[test]
+fn a_burst_faster_than_the_bit_rate_reads_as_a_full_bus_and_a_backlog_not_above_100_percent() {
+    // vcan carries frames as fast as they come: after a stall a virtual drive answered a
+    // backlog of SYNCs at once (a 60 s guest bench read 100.5 % and 102.8 %). A real 1 Mbit/s
+    // bus carries them one after another; the reading must be what it would carry.
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![0.1; 4]);
+    sim.run_ms(200);
+    let _ = sim.bridge.poll_bridge_status(sim.now);
+    sim.run_ms(90);
+    // 500 8-byte frames (135 us each: 67.5 ms of bus time) in one read, 10 ms before the
+    // window ends; TPDO2 of node 1, which the bridge does not map.
+    let f = canopen::Frame::new(0x281, &[0; 8]).unwrap();
+    for _ in 0..500 {
+        sim.bridge.handle_frame(sim.now, 0, &f);
+    }
+    let mut w = Vec::new();
+    for _ in 0..3 {
+        sim.run_ms(if w.is_empty() { 10 } else { 100 });
+        let r = sim.bridge.poll_bridge_status(sim.now).expect("due");
+        w.push((
+            r.buses[0].measured_load,
+            r.buses[0].max_backlog_us,
+            r.buses[1].clone(),
+        ));
+    }
+    let normal = w[2].2.worst_case_load;
+    // Window 1: 90 ms of normal traffic, then the bus full for the last 10 ms.
+    assert!(
+        w[0].0 <= 1.0 && (w[0].0 - (0.9 * normal + 0.1)).abs() < 0.01,
+        "{w:?}"
+    );
+    // The backlog: the burst plus the cycles queued behind it.
+    assert!((67_000..75_000).contains(&w[0].1), "{w:?}");
+    // Window 2: full all along (what did not fit), never above 1.
+    assert!(w[1].0 <= 1.0 && w[1].0 > 0.999, "{w:?}");
+    // Window 3: the rest drains; over the three windows every frame counts once.
+    let total: f64 = w.iter().map(|x| x.0 * 0.1).sum();
+    assert!(
+        (total - (0.3 * normal + 0.0675)).abs() < 0.002,
+        "{total} {w:?}"
+    );
+    // The other bus saw none of it.
+    assert_eq!(w[0].2.max_backlog_us, w[1].2.max_backlog_us);
+    assert!(w[1].2.max_backlog_us < 1000, "{w:?}");
+}
+
+#[test]
 fn shipped_configs_load_and_fit_the_ceiling() {
     for (file, buses, joints) in [("bridge.toml", 2, 6), ("bridge-planar2dof.toml", 1, 2)] {
         let path = format!("{}/{file}", env!("CARGO_MANIFEST_DIR"));
