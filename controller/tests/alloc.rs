@@ -126,14 +126,15 @@ fn optimal_controller_step_with_worker_does_not_allocate() {
 }
 
 /// Inline (lockstep): the step itself maps the horizon (arm IK) and solves the QP at each
-/// frame, with and without the shipped Fig 12 jerk term. Outside the plan steps nothing
-/// allocates. The plan steps do, 4 allocations each (544 in 136 plans, measured 2026-12-13,
-/// once the target stopped fleeing): `kvs::optimal`'s `solve_form` builds clarabel's
-/// `DefaultSettings` (two `String` fields) on every solve, though only a new solver uses
-/// them. That is left to the owner of `kvs/optimal.rs`; with it moved into the `None` arm
-/// this test can assert `c.total == 0` again. Lockstep only: in real time the worker solves.
+/// frame, with and without the shipped Fig 12 jerk term. Nothing allocates outside the plan
+/// steps. A plan step allocates at most twice (2 measured, 272 in 136 plans): clarabel 0.11's
+/// `solve()` allocates once per call (1 measured on a 2-variable problem; its timer tree
+/// clears the nested maps on every solve, `timers.rs` `InnerTimer::reset`), and a plan solves
+/// the lean form and, when that plan exceeds v_max, the full one. The
+/// solver's settings (two `String`s) are built only with a new solver; before, a plan step
+/// allocated 4 times. In real time the worker thread solves, not the 1 kHz loop.
 #[test]
-fn optimal_controller_step_inline_allocates_only_in_plan_steps() {
+fn optimal_controller_step_inline_allocates_only_in_clarabel_solves() {
     for jerk_weight in [0.0, 1e-4] {
         let mut cfg = ControllerConfig::with_rdc(rdc());
         cfg.kvs_law = KvsLaw::Optimal;
@@ -151,6 +152,12 @@ fn optimal_controller_step_inline_allocates_only_in_plan_steps() {
             0,
             "jerk_weight {jerk_weight}: {} allocations outside the plan steps",
             c.total - c.plan_steps
+        );
+        assert!(
+            c.plan_steps <= 2 * c.requests,
+            "jerk_weight {jerk_weight}: {} allocations in {} plan steps",
+            c.plan_steps,
+            c.requests
         );
     }
 }

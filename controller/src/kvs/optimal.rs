@@ -629,14 +629,16 @@ impl OptimalKvsQp {
         });
     }
 
-    fn settings(&self) -> DefaultSettings<f64> {
+    /// The solver's settings; built only with a new solver (they hold `String`s, and the 1 kHz
+    /// path must not allocate).
+    fn settings(cfg: &OptimalKvsConfig, time_limited: bool) -> DefaultSettings<f64> {
         DefaultSettings {
             verbose: false,
             presolve_enable: false,
             input_sparse_dropzeros: false,
-            max_iter: self.cfg.solver_max_iter,
-            time_limit: if self.time_limited {
-                self.cfg.solver_time_limit
+            max_iter: cfg.solver_max_iter,
+            time_limit: if time_limited {
+                cfg.solver_time_limit
             } else {
                 f64::INFINITY
             },
@@ -648,9 +650,9 @@ impl OptimalKvsQp {
             // instructions per 200 solves); tolerance 1e-6 instead of 1e-8 saves one iteration
             // (10 -> 9 median). The plan is used to ~1e-4 relative (torque rows, reference).
             max_threads: 1,
-            tol_gap_abs: self.cfg.solver_tolerance,
-            tol_gap_rel: self.cfg.solver_tolerance,
-            tol_feas: self.cfg.solver_tolerance,
+            tol_gap_abs: cfg.solver_tolerance,
+            tol_gap_rel: cfg.solver_tolerance,
+            tol_feas: cfg.solver_tolerance,
             equilibrate_enable: false,
             iterative_refinement_enable: false,
             ..DefaultSettings::default()
@@ -748,7 +750,6 @@ impl OptimalKvsQp {
     /// One solve of the lean (`lean`) or full form; writes status, iterations and the plan.
     fn solve_form(&mut self, pr: &QpProblem, lean: bool, out: &mut QpPlan) {
         self.fill_vectors(pr, lean);
-        let settings = self.settings();
         let form = if lean { &mut self.lean } else { &mut self.full };
         out.velocity_rows = form.vel;
         let solver = match &mut form.solver {
@@ -763,6 +764,7 @@ impl OptimalKvsQp {
                 s
             }
             None => {
+                let settings = Self::settings(&self.cfg, self.time_limited);
                 match DefaultSolver::new(&self.p, &self.qv, &form.a, &form.b, &form.cones, settings)
                 {
                     Ok(s) => form.solver.insert(s),
