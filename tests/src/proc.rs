@@ -63,6 +63,62 @@ pub(crate) fn set_fifo(cmd: &mut Command, priority: u8) {
     }
 }
 
+/// The host's RT throttling: SCHED_FIFO tasks may use this many us of every
+/// `sched_rt_period_us` (950 000 of 1 000 000 by default), -1 = unlimited.
+const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";
+/// The value found before the first [`RtThrottleOff`]; kept on disk so that a run killed
+/// before restoring it lets the next one restore the original, not its own -1.
+const RT_RUNTIME_SAVED: &str = "/run/hil-vcan-sched_rt_runtime_us";
+
+/// Turns the host's RT throttling off while it lives (for a SCHED_FIFO UML guest), and back
+/// to its old value when the last guard of this process drops.
+///
+/// Why: a FIFO task that keeps its CPU busy is stopped for the last 50 ms of every second
+/// (RT throttling's 950 ms / 1 s). A busy guest then froze for 40-50 ms once a second: in
+/// bench_hil the bridge missed 3.9-5.2 % of its slots with 52-53 ms SYNC gaps; with the
+/// throttling off, 0.27 % and 1.6 ms (2026-12-13, same host). The guest is pinned to one
+/// CPU, so the host keeps the others; the kernel's fair server still gives ordinary tasks
+/// queued on that CPU their share.
+pub(crate) struct RtThrottleOff(());
+
+/// (guards alive in this process, value to restore)
+static THROTTLE: std::sync::Mutex<(usize, Option<String>)> = std::sync::Mutex::new((0, None));
+
+impl RtThrottleOff {
+    /// `None` when the setting cannot be changed (not root, no such file): the guest then
+    /// runs throttled, as before.
+    pub(crate) fn acquire() -> Option<Self> {
+        let mut g = THROTTLE.lock().unwrap_or_else(|e| e.into_inner());
+        if g.0 == 0 {
+            let now = std::fs::read_to_string(RT_RUNTIME).ok()?.trim().to_owned();
+            let orig = std::fs::read_to_string(RT_RUNTIME_SAVED)
+                .map(|s| s.trim().to_owned())
+                .unwrap_or(now);
+            std::fs::write(RT_RUNTIME_SAVED, &orig).ok()?;
+            if std::fs::write(RT_RUNTIME, "-1").is_err() {
+                let _ = std::fs::remove_file(RT_RUNTIME_SAVED);
+                return None;
+            }
+            g.1 = Some(orig);
+        }
+        g.0 += 1;
+        Some(RtThrottleOff(()))
+    }
+}
+
+impl Drop for RtThrottleOff {
+    fn drop(&mut self) {
+        let mut g = THROTTLE.lock().unwrap_or_else(|e| e.into_inner());
+        g.0 -= 1;
+        if g.0 == 0
+            && let Some(orig) = g.1.take()
+            && std::fs::write(RT_RUNTIME, &orig).is_ok()
+        {
+            let _ = std::fs::remove_file(RT_RUNTIME_SAVED);
+        }
+    }
+}
+
 /// Pins `cmd` (and everything it forks) to one host CPU.
 ///
 /// For UML: each guest syscall is a ptrace stop of the guest process and a wake-up of the UML

@@ -40,7 +40,9 @@
 //! A guest boot up to the command's start takes 1.5-3 s here (2 vCPUs, shared with builds;
 //! [`RunTimes::setup`]). Guest syscalls and page faults go through ptrace, so a 1 kHz
 //! `clock_nanosleep` loop sees ~110 us median lateness; under host load, set
-//! [`VcanOptions::rt_priority`] so the UML processes preempt the host's ordinary tasks.
+//! [`VcanOptions::rt_priority`] so the UML processes preempt the host's ordinary tasks. Such
+//! a FIFO guest runs with the host's RT throttling off when the harness may change it (root):
+//! otherwise a busy guest freezes for the last 50 ms of every second.
 //!
 //! # Logs and debugging a failing guest
 //!
@@ -65,7 +67,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use crate::netns::LO_MULTICAST_SETUP;
-use crate::proc::{Ended, pin_to_one_cpu, run_with_timeout, set_fifo, steal_time};
+use crate::proc::{Ended, RtThrottleOff, pin_to_one_cpu, run_with_timeout, set_fifo, steal_time};
 use crate::rundir::RunDir;
 use crate::shell::{quote, run_lines};
 use crate::{Cmd, Error, Output, Result};
@@ -495,9 +497,11 @@ impl VcanEnv {
                 if steal_cpu.is_some() {
                     steal0 = steal_time(steal_cpu);
                 }
-                if let Some(p) = self.opts.rt_priority {
+                // A FIFO guest runs with the host's RT throttling off (see RtThrottleOff).
+                let _unthrottled = self.opts.rt_priority.and_then(|p| {
                     set_fifo(&mut c, p);
-                }
+                    RtThrottleOff::acquire()
+                });
                 dir.write("boot.sh", &boot_line(&c))?;
                 let ended = run_with_timeout(c, "linux.uml", self.opts.timeout)?;
                 (ended, "UML guest", "console.log")
