@@ -694,14 +694,20 @@ fn every_cycle_has_fresh_feedback_and_status_counts_missing_tpdos() {
     );
 }
 
-#[test]
-fn bridge_status_reports_loads_heartbeats_and_counters() {
+/// Armed with 0.1 Nm on every joint for 200 ms, the report due during boot drained: the next
+/// report covers one 100 ms window from now.
+fn armed_at_a_report_window() -> Sim {
     let mut sim = Sim::new();
     sim.boot_and_arm();
     sim.tau = Some(vec![0.1; 4]);
     sim.run_ms(200);
-    // Drain the report that was due during boot, then measure one 100 ms window.
     let _ = sim.bridge.poll_bridge_status(sim.now);
+    sim
+}
+
+#[test]
+fn bridge_status_reports_loads_heartbeats_and_counters() {
+    let mut sim = armed_at_a_report_window();
     sim.run_ms(100);
     let r = sim.bridge.poll_bridge_status(sim.now).expect("due").clone();
     assert!(
@@ -723,11 +729,7 @@ fn bridge_status_reports_loads_heartbeats_and_counters() {
 
 #[test]
 fn frames_the_adapter_could_not_send_use_no_bus_time_and_count_as_dropped() {
-    let mut sim = Sim::new();
-    sim.boot_and_arm();
-    sim.tau = Some(vec![0.1; 4]);
-    sim.run_ms(200);
-    let _ = sim.bridge.poll_bridge_status(sim.now);
+    let mut sim = armed_at_a_report_window();
     // Bus b's adapter refuses every RPDO1 of node 2 (a full queue) for one 100 ms window.
     sim.unsendable = Some((1, 0x202));
     sim.run_ms(100);
@@ -751,11 +753,7 @@ fn a_burst_faster_than_the_bit_rate_reads_as_a_full_bus_and_a_backlog_not_above_
     // vcan carries frames as fast as they come: after a stall a virtual drive answered a
     // backlog of SYNCs at once (a 60 s guest bench read 100.5 % and 102.8 %). A real 1 Mbit/s
     // bus carries them one after another; the reading must be what it would carry.
-    let mut sim = Sim::new();
-    sim.boot_and_arm();
-    sim.tau = Some(vec![0.1; 4]);
-    sim.run_ms(200);
-    let _ = sim.bridge.poll_bridge_status(sim.now);
+    let mut sim = armed_at_a_report_window();
     sim.run_ms(90);
     // 500 8-byte frames (135 us each: 67.5 ms of bus time) in one read, 10 ms before the
     // window ends; TPDO2 of node 1, which the bridge does not map.
