@@ -462,6 +462,15 @@ impl ControllerNode {
         }
     }
 
+    /// Target estimator counters of the current session: frames fused, invalid, gated and
+    /// the track's restarts (`camera_used` counts every frame handed over, valid or not).
+    pub fn vsdc_counters(&self) -> Option<controller::vsdc::VsdcCounters> {
+        match self.ctl.as_ref()? {
+            Law::Arm(c) => Some(c.vsdc_counters()),
+            Law::Planar(p) => Some(p.vsdc_counters()),
+        }
+    }
+
     /// Solve time [s] and interior-point iterations of the newest QP plan of the session, for
     /// the optimal law.
     fn qp_last_solve(&self) -> Option<(f64, u32)> {

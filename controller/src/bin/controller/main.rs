@@ -179,6 +179,9 @@ fn run() -> anyhow::Result<()> {
     if let Some(q) = node.qp_counters() {
         eprintln!("controller: QP (last session) {q:?}");
     }
+    if let Some(v) = node.vsdc_counters() {
+        eprintln!("controller: VSDC (last session) {v:?}");
+    }
     Ok(())
 }
 

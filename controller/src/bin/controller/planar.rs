@@ -177,6 +177,11 @@ impl PlanarController {
         })
     }
 
+    /// The target estimator's counters.
+    pub fn vsdc_counters(&self) -> controller::vsdc::VsdcCounters {
+        self.vsdc.counters()
+    }
+
     pub fn optimal_counters(&self) -> OptimalKvsCounters {
         self.kvs.counters()
     }
