@@ -344,19 +344,9 @@ mod tests {
     /// session into the next, with no unarmed cycle between, builds in an armed cycle.
     #[test]
     fn sessions_start_on_a_prebuilt_law() {
-        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/m16ib_constrained.toml");
-        let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
-        let mut st = JointStatus {
-            num_joints: 6,
-            q_motor: vec![0.0, -20.0, -10.0, 0.0, -30.0, 0.0],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
-            ..Default::default()
-        };
+        let (mut lcm, mut node) = memq_node("configs/m16ib_constrained.toml");
+        // The session of each status is set below.
+        let mut st = armed_m16ib_status();
         let mut k = 0;
         // Allocations of each cycle, for statuses of these sessions in turn.
         let mut run = |lcm: &mut lcm::Lcm, node: &mut ControllerNode, sessions: &[i64]| {
