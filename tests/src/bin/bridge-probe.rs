@@ -139,6 +139,19 @@ impl Probe {
             self.last = Some(s);
         }
     }
+    /// Blocks on the LCM socket (no sleep-polling) until a joint status satisfies `done`, at
+    /// most `within`; whether one did. Every status in the meantime goes through as in
+    /// [`drain`](Self::drain).
+    fn wait_for(&mut self, within: Duration, mut done: impl FnMut(&JointStatus) -> bool) -> bool {
+        let t = Instant::now();
+        let mut hit = false;
+        while !hit && t.elapsed() < within {
+            // Returns as soon as any message is dispatched (the 1 ms is only the timeout).
+            let _ = self.lcm.handle_timeout(Duration::from_millis(1));
+            self.drain(|_, s| hit |= done(s));
+        }
+        hit
+    }
     fn send(&mut self, session: i64, tau: &[f64]) {
         self.seq += 1;
         self.send_seq(self.seq, session, tau);
@@ -186,16 +199,11 @@ impl Probe {
     /// reach Operation Enabled.
     fn rearm(&mut self) -> Option<i64> {
         self.operator(OperatorCommand::FAULT_RESET);
-        let t = Instant::now();
-        let mut cleared = false;
-        while !cleared && t.elapsed() < Duration::from_secs(1) {
-            std::thread::sleep(Duration::from_millis(1));
-            self.drain(|_, s| {
-                cleared = s.session_id == 0
-                    && !s.drive_state.contains(&JointStatus::FAULT)
-                    && s.fault_code.iter().all(|&c| c == 0);
-            });
-        }
+        self.wait_for(Duration::from_secs(1), |s| {
+            s.session_id == 0
+                && !s.drive_state.contains(&JointStatus::FAULT)
+                && s.fault_code.iter().all(|&c| c == 0)
+        });
         let s = self.arm(Duration::from_secs(3));
         if s.is_none() {
             println!("rearm failed");
@@ -408,7 +416,8 @@ fn main() {
                         first_fault_seq = Some(s.seq);
                     }
                 });
-                std::thread::sleep(period);
+                // Until the next message (the bridge status is one), at most 1 ms.
+                let _ = p.lcm.handle_timeout(period);
             }
             let s = stop();
             stall_trip =
@@ -644,11 +653,7 @@ fn refuse(p: &mut Probe, mut session: i64, tau_c: &[f64], max_tau: &[f64]) {
             // Sent as soon as a new status is in: the bridge has closed that cycle and reads
             // the command before its next SYNC, so its answer is due in the next status.
             let seen = last_seen(p);
-            let t = Instant::now();
-            while last_seen(p) == seen && t.elapsed() < Duration::from_millis(5) {
-                std::thread::sleep(Duration::from_micros(50));
-                p.drain(|_, _| {});
-            }
+            p.wait_for(Duration::from_millis(5), |s| s.seq != seen);
             let before = last_seen(p);
             // CLOCK_MONOTONIC, the clock of the bridge's candump.
             let sent_us = can_linux::clock::now_ns() / 1000;
