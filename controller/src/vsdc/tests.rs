@@ -112,6 +112,23 @@ fn fixed_camera(_t: f64) -> Isometry3<f64> {
     Isometry3::translation(0.2, -0.1, 0.9)
 }
 
+/// One step with the camera at the world origin (measurements are world positions).
+fn step_fixed_camera(
+    v: &mut Vsdc,
+    now: i64,
+    measurement: Option<CameraMeasurement>,
+    est: &mut TargetEstimate,
+) {
+    v.step(
+        now,
+        &VsdcInputs {
+            camera_pose: Isometry3::identity(),
+            measurement,
+        },
+        est,
+    );
+}
+
 #[test]
 fn damped_swing_both_models_track_and_oscillator_is_better() {
     let ca = run(MotionModel::default(), true, 8.0, 0.002, fixed_camera);
@@ -260,14 +277,7 @@ fn horizon_prediction_extrapolates_constant_velocity() {
                 position_sigma: 0.001,
             }
         });
-        v.step(
-            now,
-            &VsdcInputs {
-                camera_pose: Isometry3::identity(),
-                measurement: m,
-            },
-            &mut est,
-        );
+        step_fixed_camera(&mut v, now, m, &mut est);
     }
     let mut pred = [PredictedPoint::default(); 33];
     v.predict_horizon(&mut pred);
@@ -595,14 +605,7 @@ fn lost_target_run() -> LostRun {
             Some((a, _)) if *a <= now => pending.pop_front().map(|(_, m)| m),
             _ => None,
         };
-        v.step(
-            now,
-            &VsdcInputs {
-                camera_pose: Isometry3::identity(),
-                measurement,
-            },
-            &mut est,
-        );
+        step_fixed_camera(&mut v, now, measurement, &mut est);
         if est.outcome == MeasurementOutcome::Fused {
             last_fused = est.position;
         }
@@ -670,14 +673,7 @@ fn a_gated_out_track_restarts_from_the_frames() {
                 orientation: None,
                 position_sigma: 0.001,
             });
-            v.step(
-                now,
-                &VsdcInputs {
-                    camera_pose: Isometry3::identity(),
-                    measurement: m,
-                },
-                &mut est,
-            );
+            step_fixed_camera(v, now, m, &mut est);
             last = (est.position - b).norm();
         }
         last
