@@ -437,20 +437,10 @@ mod tests {
     /// A status whose joint count is not the model's is malformed: zero torque, counted.
     #[test]
     fn status_with_the_wrong_joint_count_is_malformed() {
-        let path =
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("configs/planar2dof_constrained.toml");
-        let mut lcm = lcm::Lcm::memq().unwrap();
-        let mut node = ControllerNode::new(&mut lcm, config::load(&path).unwrap(), None).unwrap();
+        let (mut lcm, mut node) = memq_node("configs/planar2dof_constrained.toml");
         let six = JointStatus {
-            session_id: 1,
-            num_joints: 6,
             q_motor: vec![0.1; 6],
-            qd_motor: vec![0.0; 6],
-            tau_measured: vec![0.0; 6],
-            tau_commanded: vec![0.0; 6],
-            drive_state: vec![JointStatus::ENABLED; 6],
-            fault_code: vec![0; 6],
-            ..Default::default()
+            ..armed_m16ib_status()
         };
         for k in 0..10 {
             lcm.publish(
