@@ -883,27 +883,23 @@ fn bridge_candump_records_every_frame_and_decodes_with_the_dbc() {
         let dlc: usize = it.nth(1).and_then(|v| v.parse().ok()).expect("BO_ dlc");
         msgs.insert(id, dlc);
     }
+    // Every line is `(sec.usec) iface id#data`.
+    let logged = frames(log);
+    assert_eq!(
+        logged.len(),
+        log.lines().count(),
+        "lines that are not candump -L frames"
+    );
     let mut last_t = 0.0f64;
-    for l in log.lines() {
-        // `(sec.usec) vcan0 181#0123...`
-        let mut it = l.split_whitespace();
-        let t: f64 = it
-            .next()
-            .and_then(|t| t.strip_prefix('(')?.strip_suffix(')')?.parse().ok())
-            .unwrap_or_else(|| panic!("{l}: no (sec.usec)"));
-        assert!(t >= last_t - 0.002, "{l}: time runs back from {last_t}");
-        last_t = last_t.max(t);
-        let iface = it.next().expect("interface");
-        assert!(iface == "vcan0" || iface == "vcan1", "{l}");
-        let (id, data) = it
-            .next()
-            .and_then(|f| f.split_once('#'))
-            .unwrap_or_else(|| panic!("{l}: not id#data"));
-        let id = u32::from_str_radix(id, 16).expect("hex id");
+    for f in &logged {
+        let at = format!("frame at {:.6} s on {}, id 0x{:03X}", f.t, f.iface, f.id);
+        assert!(f.t >= last_t - 0.002, "{at}: time runs back from {last_t}");
+        last_t = last_t.max(f.t);
+        assert!(f.iface == "vcan0" || f.iface == "vcan1", "{at}");
         let dlc = msgs
-            .get(&id)
-            .unwrap_or_else(|| panic!("{l}: id 0x{id:03X} is not in the DBC"));
-        assert_eq!(data.len() / 2, *dlc, "{l}: DBC length {dlc}");
+            .get(&f.id)
+            .unwrap_or_else(|| panic!("{at}: not in the DBC"));
+        assert_eq!(f.data.len(), *dlc, "{at}: DBC length {dlc}");
     }
     // With cantools (scripts/setup.sh installs it where pip is allowed): named signals.
     let ok = Command::new("python3")
