@@ -35,6 +35,7 @@ use std::time::Duration;
 
 use common::{build_sibling, field, q, vcan};
 use hil_tests::Cmd;
+use hil_tests::bench::GUEST_FEEDBACK_LOSS_CYCLES;
 use hil_tests::sections::Sections;
 use hil_tests::vcan::VcanOptions;
 use lcmtypes::hil::BridgeStatus as Bs;
@@ -74,14 +75,16 @@ fn boot_and_run() -> Run {
     // The UML guest's single CPU is near saturation with two 1 kHz LCM streams (each syscall
     // is a ptrace round trip), so command gaps of several ms occur: the watchdog is set to
     // 20/40 ms here (the 3/5 ms defaults are covered by hil-bridge's simulated-time tests).
-    let cfg = "[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 40000\n\
-               feedback_loss_cycles = 100\n\
+    let cfg = format!(
+        "[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 40000\n\
+               feedback_loss_cycles = {GUEST_FEEDBACK_LOSS_CYCLES}\n\
                [[bus]]\nname = \"a\"\ninterface = \"vcan0\"\n\
                [[bus]]\nname = \"b\"\ninterface = \"vcan1\"\n\
                [[joint]]\nname = \"joint1\"\nbus = \"a\"\nnode = 1\nrated_torque_nm = 15.0\n\
                counts_per_rev = 1024000\nmax_torque_nm = 15.0\n\
                [[joint]]\nname = \"joint2\"\nbus = \"b\"\nnode = 2\nrated_torque_nm = 5.0\n\
-               counts_per_rev = 1024000\nmax_torque_nm = 5.0\ndirection = -1\n";
+               counts_per_rev = 1024000\nmax_torque_nm = 5.0\ndirection = -1\n"
+    );
     let cfg_path = w.join("bridge.toml");
     std::fs::write(&cfg_path, cfg).unwrap();
     let hold: f64 = std::env::var("HIL_BRIDGE_HOLD_S")
@@ -663,17 +666,19 @@ fn lost_feedback_quick_stops_every_drive_within_two_cycles() {
     // (`feedback_loss_cycles` here; the exact count is asserted under simulated time in
     // hil-bridge/tests).
     let (b, _) = trip_of("feedback", Bs::STOP_FEEDBACK_LOST, 2.0, "FeedbackLost");
-    // At the bus: after node 2's last TPDO (0x182) on vcan1, the 100th cycle without one is
-    // the fault; counted in SYNCs from that TPDO, both buses carry the quick-stop
-    // controlword by cycle 102 (the exact count, 101 with a punctual drive, is asserted under
-    // simulated time; a drive late just before its TPDOs stop can only bring it earlier).
+    // At the bus: after node 2's last TPDO (0x182) on vcan1, the limit-th cycle without one
+    // (GUEST_FEEDBACK_LOSS_CYCLES, 100) is the fault; counted in SYNCs from that TPDO, both
+    // buses carry the quick-stop controlword by cycle limit + 2 (the exact count, limit + 1
+    // with a punctual drive, is asserted under simulated time; a drive late just before its
+    // TPDOs stop can only bring it earlier, by up to 10 cycles here).
     let log = frames(dump("feedback"));
     let last_tpdo = last_time(&log, |f| f.id == 0x182).expect("a TPDO of node 2 in the candump");
     let qs = quick_stop_cycles(&log, last_tpdo);
+    let limit = GUEST_FEEDBACK_LOSS_CYCLES as usize;
     eprintln!("feedback: last TPDO at {last_tpdo:.6} s, quick stop in cycle {qs:?}");
     assert!(
         qs.iter()
-            .all(|c| c.is_some_and(|c| (90..=102).contains(&c))),
+            .all(|c| c.is_some_and(|c| (limit - 10..=limit + 2).contains(&c))),
         "{qs:?}"
     );
     let s = line(b, "safety_counts ");
