@@ -119,7 +119,7 @@ fn boot_and_run() -> Run {
             (sleep 0.3; exec {hb} {cfg} --rt-priority 70 --duration-s {bridge_s} {hb_extra} > /dev/shm/bridge.out 2> /dev/shm/bridge.err) &
             hbp=$!
             {side}
-            {probe} {prio} {probe_args}
+            {probe} --rt-priority 50 {probe_args}
             echo \"probe_status=$?\"
             head -1 /proc/stat
             wait $hbp
@@ -133,15 +133,6 @@ fn boot_and_run() -> Run {
             ip link set vcan1 up 2>/dev/null
             echo \"status=0\"
             ",
-            // Below the drives (60) by default, as a controller whose cycles the bus
-            // timing must not wait for. The refusal timing counts cycles from a status to
-            // the probe's command: there it runs above the drives, so their physics step
-            // does not hold its command past the next SYNC.
-            prio = if name == "refuse" {
-                "--rt-priority 65"
-            } else {
-                "--rt-priority 50"
-            },
             dest = if name == "main" {
                 candump.clone()
             } else {

@@ -655,10 +655,18 @@ fn refuse(p: &mut Probe, mut session: i64, tau_c: &[f64], max_tau: &[f64]) {
             let seen = last_seen(p);
             p.wait_for(Duration::from_millis(5), |s| s.seq != seen);
             let before = last_seen(p);
-            // CLOCK_MONOTONIC, the clock of the bridge's candump.
-            let sent_us = can_linux::clock::now_ns() / 1000;
+            // When the first bad command had left (CLOCK_MONOTONIC, the clock of the bridge's
+            // candump): read after the send, so a preemption between the two cannot move it
+            // before the command and add a cycle to the count.
+            let sent_us = std::cell::Cell::new(0u64);
+            let bad_stamped = |p: &mut Probe| {
+                bad(p);
+                if sent_us.get() == 0 {
+                    sent_us.set(can_linux::clock::now_ns() / 1000);
+                }
+            };
             for _ in 0..10 {
-                step(p, bad, &mut |s| {
+                step(p, &bad_stamped, &mut |s| {
                     if first.is_none() && s.seq > before && answer(s) {
                         first = Some(s.seq);
                     }
@@ -675,7 +683,8 @@ fn refuse(p: &mut Probe, mut session: i64, tau_c: &[f64], max_tau: &[f64]) {
             }
             let after = first.map_or(-1, |f| f - before);
             rounds.push(format!(
-                "bad_round kind={kind} sent_us={sent_us} status_after={after} wrong_statuses={wrongs}"
+                "bad_round kind={kind} sent_us={} status_after={after} wrong_statuses={wrongs}",
+                sent_us.get()
             ));
             (after, wrongs)
         };
