@@ -15,6 +15,7 @@
 //! splits a guest run's stdout back into the programs it ran.
 
 pub mod bench;
+pub mod floor;
 pub mod netns;
 mod proc;
 pub mod report;
