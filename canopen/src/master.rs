@@ -2,14 +2,18 @@
 //!
 //! Boot: NMT reset node, wait for the boot-up messages, configure each drive by SDO (rated
 //! torque check, mode 10 and its read-back from 0x6061, max torque, cycle period, heartbeat,
-//! PDO mapping and transmission type 1), NMT start once every drive is configured. The power state machine is walked to Operation Enabled only after
-//! [`DriveMaster::arm`], one step per cycle through the controlword in RPDO1.
+//! PDO mapping and transmission type 1), NMT start once every drive is configured. The power
+//! state machine is walked to Operation Enabled only after [`DriveMaster::arm`], one step per
+//! cycle through the controlword in RPDO1; [`DriveMaster::arm_to_switched_on`] walks it only
+//! to Switched On (power stage ready, brake engaged, zero torque) until
+//! [`DriveMaster::enable_operation`].
 //!
 //! Cycle ([`DriveMaster::cycle`]): one RPDO1 per drive (controlword + target torque in per
 //! mille of rated torque), then SYNC; the drives apply the RPDOs at that SYNC and answer with
-//! TPDO1, which becomes [`MasterEvent::Feedback`]. Torque is zero unless armed and the drive
-//! reports Operation Enabled. With [`MasterConfig::sync_counter`] the SYNC carries a counter
-//! that the drives echo in the statusword, so a late answer to an older SYNC is stale.
+//! TPDO1, which becomes [`MasterEvent::Feedback`]. Torque is zero unless armed (and not held in
+//! Switched On) and the drive reports Operation Enabled. With [`MasterConfig::sync_counter`]
+//! the SYNC carries a counter that the drives echo in the statusword, so a late answer to an
+//! older SYNC is stale.
 //!
 //! Safety latch: a drive fault, a non-zero EMCY, a lost heartbeat, lost feedback
 //! ([`MasterConfig::feedback_loss_cycles`] cycles in a row without a fresh TPDO), an unexpected
@@ -321,6 +325,8 @@ pub struct DriveMaster {
     by_node: [u8; 128],
     boot_deadline: Option<Instant>,
     armed: bool,
+    /// Armed, but walked no further than Switched On.
+    hold_switched_on: bool,
     quick_stop: bool,
     cycles: u64,
     last_cycle: Instant,
@@ -335,6 +341,20 @@ pub struct DriveMaster {
     bus_errors: u64,
     events: VecDeque<MasterEvent>,
     events_dropped: u64,
+}
+
+/// The controlword that moves a drive in `state` one step towards Switched On, and keeps it
+/// there.
+fn next_controlword_to_switched_on(state: State) -> u16 {
+    match state {
+        State::SwitchOnDisabled => cw::SHUTDOWN,
+        State::ReadyToSwitchOn | State::SwitchedOn => cw::SWITCH_ON,
+        State::OperationEnabled => cw::DISABLE_OPERATION,
+        State::NotReadyToSwitchOn
+        | State::QuickStopActive
+        | State::FaultReactionActive
+        | State::Fault => cw::DISABLE_VOLTAGE,
+    }
 }
 
 fn a(index: u16, sub: u8) -> Address {
@@ -479,6 +499,7 @@ impl DriveMaster {
             by_node,
             boot_deadline: None,
             armed: false,
+            hold_switched_on: false,
             quick_stop: false,
             cycles: 0,
             last_cycle: Instant::ZERO,
@@ -498,6 +519,7 @@ impl DriveMaster {
     /// Resets every drive (NMT reset node) and starts the boot sequence.
     pub fn start(&mut self, now: Instant) {
         self.armed = false;
+        self.hold_switched_on = false;
         self.quick_stop = false;
         for i in 0..self.drives.len() {
             let d = &mut self.drives[i];
@@ -526,6 +548,33 @@ impl DriveMaster {
     /// Walks every drive to Operation Enabled over the next cycles. Refused unless every drive
     /// is operational, has a heartbeat and is not in Fault.
     pub fn arm(&mut self) -> Result<(), ArmError> {
+        self.check_armable()?;
+        self.armed = true;
+        self.hold_switched_on = false;
+        self.quick_stop = false;
+        Ok(())
+    }
+
+    /// As [`arm`](Self::arm), but walks every drive only to Switched On and holds it there
+    /// with zero torque (a drive already further is sent "disable operation", one in Quick
+    /// Stop Active "disable voltage" first) until [`enable_operation`](Self::enable_operation).
+    pub fn arm_to_switched_on(&mut self) -> Result<(), ArmError> {
+        self.check_armable()?;
+        self.armed = true;
+        self.hold_switched_on = true;
+        self.quick_stop = false;
+        Ok(())
+    }
+
+    /// Completes an [`arm_to_switched_on`](Self::arm_to_switched_on): the walk goes on to
+    /// Operation Enabled. Does nothing unless armed.
+    pub fn enable_operation(&mut self) {
+        if self.armed {
+            self.hold_switched_on = false;
+        }
+    }
+
+    fn check_armable(&self) -> Result<(), ArmError> {
         for d in &self.drives {
             let node = d.setup.node.get();
             if d.phase != Phase::Operational {
@@ -541,14 +590,13 @@ impl DriveMaster {
                 return Err(ArmError::Faulted(node));
             }
         }
-        self.armed = true;
-        self.quick_stop = false;
         Ok(())
     }
 
     /// Disables every drive ("disable voltage"): zero torque, Switch On Disabled.
     pub fn disarm(&mut self) {
         self.armed = false;
+        self.hold_switched_on = false;
         self.quick_stop = false;
     }
 
@@ -643,12 +691,15 @@ impl DriveMaster {
                 cw::FAULT_RESET
             } else if self.quick_stop {
                 cw::QUICK_STOP
+            } else if self.armed && self.hold_switched_on {
+                state.map_or(cw::DISABLE_VOLTAGE, next_controlword_to_switched_on)
             } else if self.armed {
                 state.map_or(cw::DISABLE_VOLTAGE, next_controlword_to_enable)
             } else {
                 cw::DISABLE_VOLTAGE
             };
-            let enabled = self.armed && state == Some(State::OperationEnabled);
+            let enabled =
+                self.armed && !self.hold_switched_on && state == Some(State::OperationEnabled);
             let rpdo = Rpdo1 {
                 controlword,
                 target_torque: if enabled { d.permille } else { 0 },
@@ -865,6 +916,7 @@ impl DriveMaster {
     fn trip(&mut self, node: Option<NodeId>, cause: StopCause) {
         let was = self.quick_stop && !self.armed;
         self.armed = false;
+        self.hold_switched_on = false;
         self.quick_stop = true;
         if !was || cause == StopCause::Commanded {
             self.push_event(MasterEvent::SafetyStop { node, cause });
@@ -1073,5 +1125,40 @@ impl DriveMaster {
             }
         }
         self.push_event(MasterEvent::Feedback(fb));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cia402::PowerStateMachine;
+
+    /// From every state the drive can be armed in, the hold walk ends in Switched On and stays.
+    #[test]
+    fn switched_on_walk_ends_in_switched_on_from_any_armable_state() {
+        let starts: [&[u16]; 5] = [
+            &[],
+            &[cw::SHUTDOWN],
+            &[cw::SHUTDOWN, cw::SWITCH_ON],
+            &[cw::SHUTDOWN, cw::SWITCH_ON, cw::ENABLE_OPERATION],
+            &[
+                cw::SHUTDOWN,
+                cw::SWITCH_ON,
+                cw::ENABLE_OPERATION,
+                cw::QUICK_STOP,
+            ],
+        ];
+        for path in starts {
+            let mut psm = PowerStateMachine::new();
+            psm.initialised();
+            for &c in path {
+                psm.on_controlword(c, 2);
+            }
+            let from = psm.state();
+            for _ in 0..5 {
+                psm.on_controlword(next_controlword_to_switched_on(psm.state()), 2);
+            }
+            assert_eq!(psm.state(), State::SwitchedOn, "from {from:?}");
+        }
     }
 }
