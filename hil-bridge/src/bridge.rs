@@ -7,12 +7,19 @@
 //! every joint's TPDO for that cycle's SYNC is in) and [`Bridge::poll_bridge_status`] (every
 //! `status_period_ms`). `now` is always an argument; nothing here reads a clock or a socket.
 //!
+//! Arming: ARM opens a session and walks the drives only to Switched On (power stage ready,
+//! holding brake engaged, zero torque). The first accepted command of the session (any mode)
+//! completes the walk to Operation Enabled and starts the command watchdog; without one within
+//! `timeouts.arming_timeout_ms` the bridge disables the drives and ends the session
+//! ([`Event::ArmTimedOut`]): a refused arm, not a latched stop.
+//!
 //! Safety, on top of each bus master's own latch (drive fault, EMCY, heartbeat loss, feedback
 //! loss after `feedback_loss_cycles` cycles in a row without a drive's TPDO, error frames
-//! quick-stop that bus): a stop on any bus quick-stops every bus, in the same cycle; a command older than
-//! `watchdog_us` gives zero torque and one older than `watchdog_quick_stop_us` a quick stop;
-//! commands must carry the session id issued at ARM and a rising seq. Every stop latches: only
-//! FAULT_RESET then ARM (a new session) gives torque again.
+//! quick-stop that bus): a stop on any bus quick-stops every bus, in the same cycle; once the
+//! first command is in, a command older than `watchdog_us` gives zero torque and one older
+//! than `watchdog_quick_stop_us` a quick stop; commands must carry the session id issued at
+//! ARM and a rising seq. Every stop latches: only FAULT_RESET then ARM (a new session) gives
+//! torque again.
 //!
 //! Architecture invariant: after [`Bridge::new`] nothing allocates (queues and status buffers
 //! are sized up front, events are `Copy`).
@@ -77,6 +84,9 @@ pub enum OperatorRefused {
     Latched(Trip),
     #[error("bus {bus}: {err}")]
     Drive { bus: usize, err: ArmError },
+    /// ARM while session `session_id` is open; that session goes on unchanged.
+    #[error("session {session_id} is open; DISARM first")]
+    AlreadyArmed { session_id: i64 },
 }
 
 /// Why every drive was quick-stopped.
@@ -106,8 +116,21 @@ pub enum Event {
         bus: usize,
         event: MasterEvent,
     },
+    /// ARM accepted: the drives walk to Switched On and wait for the session's first command.
     Armed {
         session_id: i64,
+    },
+    /// The session's first command came `waited_us` after ARM: the drives walk on to
+    /// Operation Enabled and the command watchdog runs from now on.
+    FirstCommand {
+        session_id: i64,
+        waited_us: u64,
+    },
+    /// No command of the session within `timeouts.arming_timeout_ms` of ARM: the drives were
+    /// disabled and the session ended. Not a safety stop: nothing is latched.
+    ArmTimedOut {
+        session_id: i64,
+        waited_us: u64,
     },
     Disarmed,
     /// Every drive on every bus was quick-stopped; latched until FAULT_RESET.
@@ -206,6 +229,10 @@ pub struct Counters {
     /// Cycles run with zero torque because the command stream was stale.
     pub watchdog_cycles: u64,
     pub safety_stops: u64,
+    /// ARMs that ended at `timeouts.arming_timeout_ms` without a command ([`Event::ArmTimedOut`]).
+    pub arm_timeouts: u64,
+    /// ARMs refused, for any reason ([`OperatorRefused`]).
+    pub arms_refused: u64,
     /// Feedback losses of any drive (`timeouts.feedback_loss_cycles` misses in a row), also
     /// those while a stop was already latched.
     pub feedback_losses: u64,
@@ -323,6 +350,8 @@ pub struct Bridge {
     node_joint: Vec<[u8; 128]>,
     session_id: i64,
     next_session: i64,
+    /// When the open session was armed, while it waits for its first command.
+    arming_since: Option<Instant>,
     last_seq: Option<i64>,
     last_cmd_at: Instant,
     stale: bool,
@@ -470,6 +499,7 @@ impl Bridge {
             node_joint,
             session_id: 0,
             next_session: first_session.max(1),
+            arming_since: None,
             last_seq: None,
             last_cmd_at: Instant::ZERO,
             stale: false,
@@ -493,46 +523,34 @@ impl Bridge {
 
     // ------------------------------------------------------------ inputs
 
-    /// Resets every node on every bus and starts the boot and SDO configuration.
+    /// Resets every node on every bus and starts the boot and SDO configuration; an open
+    /// session ends.
     pub fn start(&mut self, now: Instant) {
         self.input_at = now;
         for b in &mut self.buses {
             b.master.start(now);
         }
+        self.end_session();
         self.window_start = now;
         self.next_report = Some(now.add_micros(self.cfg.status_period_ms as u64 * 1000));
         self.drain_masters(now);
     }
 
-    /// ARM opens a new session (walks the drives to Operation Enabled over the next cycles);
-    /// refused while a stop is latched or a drive is not ready. Returns the session id (0 for
-    /// the other commands).
+    /// ARM opens a new session and walks the drives to Switched On with zero torque (the
+    /// session's first command completes the walk, see the module doc); refused while a stop
+    /// is latched, while a drive is not ready, and while a session is open
+    /// ([`OperatorRefused::AlreadyArmed`]: the open session and its watchdog go on unchanged,
+    /// so repeated ARMs cannot hold torque on the bus). A refused ARM leaves no session.
+    /// Returns the session id (0 for the other commands).
     pub fn handle_operator(&mut self, now: Instant, op: Operator) -> Result<i64, OperatorRefused> {
         self.input_at = now;
         match op {
             Operator::Arm => {
-                if let Some(t) = self.latched {
-                    return Err(OperatorRefused::Latched(t));
+                let r = self.arm(now);
+                if r.is_err() {
+                    self.counters.arms_refused += 1;
                 }
-                for (bus, b) in self.buses.iter_mut().enumerate() {
-                    if let Err(err) = b.master.arm() {
-                        for b in &mut self.buses {
-                            b.master.disarm();
-                        }
-                        self.session_id = 0;
-                        return Err(OperatorRefused::Drive { bus, err });
-                    }
-                }
-                self.session_id = self.next_session;
-                self.next_session += 1;
-                self.last_seq = None;
-                self.last_cmd_at = now;
-                self.stale = false;
-                self.tau.iter_mut().for_each(|t| *t = 0.0);
-                self.push(Event::Armed {
-                    session_id: self.session_id,
-                });
-                Ok(self.session_id)
+                r
             }
             Operator::Disarm => {
                 for b in &mut self.buses {
@@ -594,6 +612,15 @@ impl Bridge {
         self.last_seq = Some(c.seq);
         self.last_cmd_at = now;
         self.stale = false;
+        if let Some(t0) = self.arming_since.take() {
+            for b in &mut self.buses {
+                b.master.enable_operation();
+            }
+            self.push(Event::FirstCommand {
+                session_id: self.session_id,
+                waited_us: now.micros_since(t0),
+            });
+        }
         self.counters.commands_accepted += 1;
         let mut clamped = None;
         for (i, (&req, j)) in c.tau_motor.iter().zip(&self.joints).enumerate() {
@@ -676,8 +703,8 @@ impl Bridge {
             .min()
     }
 
-    /// One control cycle: the last cycle closed on every bus (feedback loss), the command
-    /// watchdog, then RPDOs and SYNC on every bus.
+    /// One control cycle: the last cycle closed on every bus (feedback loss), the arming
+    /// timeout or the command watchdog, then RPDOs and SYNC on every bus.
     pub fn cycle(&mut self, now: Instant) {
         self.input_at = now;
         if self.status_pending {
@@ -689,7 +716,21 @@ impl Bridge {
             b.master.close_cycle();
         }
         self.drain_masters(now);
-        if self.session_id != 0 {
+        if let Some(t0) = self.arming_since {
+            let waited_us = now.micros_since(t0);
+            if waited_us > self.cfg.timeouts.arming_timeout_ms as u64 * 1000 {
+                let session_id = self.session_id;
+                for b in &mut self.buses {
+                    b.master.disarm();
+                }
+                self.end_session();
+                self.counters.arm_timeouts += 1;
+                self.push(Event::ArmTimedOut {
+                    session_id,
+                    waited_us,
+                });
+            }
+        } else if self.session_id != 0 {
             let age = now.micros_since(self.last_cmd_at);
             let t = self.cfg.timeouts;
             if age > t.watchdog_quick_stop_us {
@@ -817,6 +858,10 @@ impl Bridge {
     pub fn session_id(&self) -> i64 {
         self.session_id
     }
+    /// A session is open and waits for its first command (drives held in Switched On).
+    pub fn arming(&self) -> bool {
+        self.arming_since.is_some()
+    }
     /// The latched stop, if any.
     pub fn latched(&self) -> Option<Trip> {
         self.latched
@@ -859,6 +904,35 @@ impl Bridge {
 
     // ------------------------------------------------------------ internals
 
+    fn arm(&mut self, now: Instant) -> Result<i64, OperatorRefused> {
+        if let Some(t) = self.latched {
+            return Err(OperatorRefused::Latched(t));
+        }
+        if self.session_id != 0 {
+            return Err(OperatorRefused::AlreadyArmed {
+                session_id: self.session_id,
+            });
+        }
+        for bus in 0..self.buses.len() {
+            if let Err(err) = self.buses[bus].master.arm_to_switched_on() {
+                for b in &mut self.buses {
+                    b.master.disarm();
+                }
+                self.end_session();
+                return Err(OperatorRefused::Drive { bus, err });
+            }
+        }
+        self.end_session();
+        self.session_id = self.next_session;
+        self.next_session += 1;
+        self.arming_since = Some(now);
+        self.last_cmd_at = now;
+        self.push(Event::Armed {
+            session_id: self.session_id,
+        });
+        Ok(self.session_id)
+    }
+
     fn check_command(&self, c: &Command<'_>) -> Result<(), CommandRefused> {
         if self.session_id == 0 {
             return Err(CommandRefused::NotArmed);
@@ -896,6 +970,7 @@ impl Bridge {
 
     fn end_session(&mut self) {
         self.session_id = 0;
+        self.arming_since = None;
         self.last_seq = None;
         self.stale = false;
         self.tau.iter_mut().for_each(|t| *t = 0.0);

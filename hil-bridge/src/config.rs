@@ -103,7 +103,8 @@ fn plus_one() -> i8 {
     1
 }
 
-/// Timeouts. The watchdog ages are measured from the last accepted joint command.
+/// Timeouts. The watchdog ages are measured from the last accepted joint command; the
+/// watchdog runs from a session's first command on, the arming timeout before it.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Timeouts {
@@ -111,6 +112,9 @@ pub struct Timeouts {
     pub watchdog_us: u64,
     /// A command older than this quick-stops every drive, µs (>= `watchdog_us`).
     pub watchdog_quick_stop_us: u64,
+    /// A session whose first command has not come this long after ARM ends: drives disabled,
+    /// nothing latched (a refused arm, not a safety stop), ms.
+    pub arming_timeout_ms: u32,
     /// Heartbeat producer time written to each drive's 0x1017, ms.
     pub heartbeat_producer_ms: u16,
     /// A drive whose heartbeat is older than this is lost, ms.
@@ -130,6 +134,7 @@ impl Default for Timeouts {
         Timeouts {
             watchdog_us: 3_000,
             watchdog_quick_stop_us: 5_000,
+            arming_timeout_ms: 500,
             heartbeat_producer_ms: 100,
             heartbeat_timeout_ms: 250,
             boot_timeout_ms: 2_000,
@@ -167,6 +172,10 @@ pub struct Config {
     #[serde(rename = "joint")]
     pub joints: Vec<JointConfig>,
 }
+
+/// Accepted `timeouts.arming_timeout_ms`: long enough for a controller to see the session in
+/// the joint status and answer, short enough that drives do not stand powered without one.
+pub const ARMING_TIMEOUT_MS: std::ops::RangeInclusive<u32> = 10..=10_000;
 
 /// Largest `timeouts.feedback_loss_cycles`: 10 s at 1 kHz, far beyond the heartbeat timeout.
 pub const MAX_FEEDBACK_LOSS_CYCLES: u32 = 10_000;
@@ -222,6 +231,16 @@ impl Config {
             return Err(field(
                 "timeouts.watchdog_quick_stop_us",
                 "must be >= timeouts.watchdog_us",
+            ));
+        }
+        if !ARMING_TIMEOUT_MS.contains(&t.arming_timeout_ms) {
+            return Err(field(
+                "timeouts.arming_timeout_ms",
+                format!(
+                    "must be {}..={} ms",
+                    ARMING_TIMEOUT_MS.start(),
+                    ARMING_TIMEOUT_MS.end()
+                ),
             ));
         }
         if t.heartbeat_producer_ms == 0 {
@@ -469,6 +488,26 @@ mod tests {
             let e = err(&with(bad));
             assert!(e.contains("feedback_loss_cycles"), "{e}");
         }
+    }
+
+    #[test]
+    fn arming_timeout_defaults_to_500_ms_and_is_checked() {
+        let c = Config::from_toml(TWO_BUSES).unwrap();
+        assert_eq!(c.timeouts.arming_timeout_ms, 500);
+        let with = |v: &str| format!("[timeouts]\narming_timeout_ms = {v}\n{TWO_BUSES}");
+        for ok in ["10", "2000", "10000"] {
+            let c = Config::from_toml(&with(ok)).unwrap();
+            assert_eq!(c.timeouts.arming_timeout_ms, ok.parse::<u32>().unwrap());
+        }
+        for bad in ["0", "9", "10001"] {
+            let e = err(&with(bad));
+            assert!(
+                e.contains("`timeouts.arming_timeout_ms`: must be 10..=10000 ms"),
+                "{e}"
+            );
+        }
+        let e = err(&with("-1"));
+        assert!(e.contains("arming_timeout_ms"), "{e}");
     }
 
     #[test]

@@ -26,7 +26,7 @@
 //! SIGINT/SIGTERM: the cycle thread disarms (zero torque, "disable voltage"), keeps cycling
 //! for `--shutdown-cycles` so the drives receive it, then exits. At exit a table of cycle
 //! statistics is printed (missed cycles, SYNC jitter, SYNC-to-feedback round trip,
-//! fresh-feedback fraction, bus loads, LCM and candump counters).
+//! fresh-feedback fraction, bus loads, LCM and candump counters, the safety and arming counts).
 
 use anyhow::{Context, bail};
 use can_linux::{CanLinux, Poller, clock};
@@ -62,7 +62,8 @@ struct Args {
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
-    /// Send ARM by itself once every drive is operational (tests and benches only).
+    /// Send ARM by itself once every drive is operational (tests and benches only). The
+    /// session still needs its first command within `timeouts.arming_timeout_ms`.
     #[arg(long)]
     auto_arm: bool,
     /// Cycles run after a stop request so the drives receive zero torque and disable.
@@ -237,6 +238,28 @@ fn log_event(e: &Event) {
             warn!(joint, requested_nm, "command clamped to max_torque_nm")
         }
         Event::CommandStale { age_us } => warn!(age_us, "command stream stale: zero torque"),
+        Event::Armed { session_id } => {
+            info!(
+                session_id,
+                "armed: drives to Switched On, waiting for the first command"
+            )
+        }
+        Event::FirstCommand {
+            session_id,
+            waited_us,
+        } => info!(
+            session_id,
+            waited_us, "first command: drives to Operation Enabled, watchdog on"
+        ),
+        Event::ArmTimedOut {
+            session_id,
+            waited_us,
+        } => warn!(
+            session_id,
+            waited_us,
+            "ARM TIMED OUT: no command within timeouts.arming_timeout_ms, drives disabled \
+             (refused arm, nothing latched)"
+        ),
         Event::Drive {
             bus,
             event: event @ MasterEvent::ConfigFailed { .. },
@@ -517,6 +540,11 @@ impl std::fmt::Display for Stats {
             self.core.watchdog_cycles, self.core.safety_stops, self.core.feedback_losses
         )?;
         let c = &self.core;
+        writeln!(
+            f,
+            "arming            arm_timeouts {} arms_refused {}",
+            c.arm_timeouts, c.arms_refused
+        )?;
         writeln!(
             f,
             "commands          accepted={} clamped={} refused: wrong_session={} stale_seq={} \

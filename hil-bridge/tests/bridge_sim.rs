@@ -806,3 +806,345 @@ fn shipped_configs_load_and_fit_the_ceiling() {
         }
     }
 }
+
+/// (controlword, target torque) of every RPDO1 the bridge sent at or after `t`.
+fn rpdos_since(sim: &Sim, t: Instant) -> Vec<(u16, i16)> {
+    sim.sent
+        .iter()
+        .filter(|(at, _, f)| *at >= t && (0x201..=0x27F).contains(&f.id()))
+        .map(|(_, _, f)| {
+            let d = f.data();
+            (
+                u16::from_le_bytes([d[0], d[1]]),
+                i16::from_le_bytes([d[2], d[3]]),
+            )
+        })
+        .collect()
+}
+
+/// (controlword, target torque) of the RPDO1 to bus 0 node 1 at `at`.
+fn rpdo_at(sim: &Sim, at: Instant) -> Option<(u16, i16)> {
+    sim.sent
+        .iter()
+        .find(|(t, b, f)| *t == at && *b == 0 && f.id() == 0x201)
+        .map(|(_, _, f)| {
+            let d = f.data();
+            (
+                u16::from_le_bytes([d[0], d[1]]),
+                i16::from_le_bytes([d[2], d[3]]),
+            )
+        })
+}
+
+fn entered_operation_enabled(sim: &Sim) -> bool {
+    sim.events.iter().any(|e| {
+        matches!(
+            e,
+            Event::Drive {
+                event: MasterEvent::StateChanged {
+                    to: Some(State::OperationEnabled),
+                    ..
+                },
+                ..
+            }
+        )
+    })
+}
+
+#[test]
+fn arm_holds_the_drives_in_switched_on_with_zero_torque_until_the_first_command() {
+    let mut sim = Sim::new();
+    sim.boot();
+    let t_arm = sim.now;
+    let s = sim.arm_only();
+    let n0 = sim.statuses.len();
+    sim.run_ms(400);
+    assert!(
+        all_states(&sim).iter().all(|&s| s == State::SwitchedOn),
+        "{:?}",
+        all_states(&sim)
+    );
+    assert!(!entered_operation_enabled(&sim));
+    let r = rpdos_since(&sim, t_arm.add_micros(1));
+    assert_eq!(r.len(), 4 * 400);
+    assert!(
+        r.iter()
+            .all(|&(c, t)| t == 0 && (c == cw::SHUTDOWN || c == cw::SWITCH_ON)),
+        "{r:?}"
+    );
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.applied_torque_permille() == 0)
+    );
+    // No watchdog before the first command: 400 ms without one, the session is open.
+    assert!(sim.safety_stops().is_empty(), "{:?}", sim.safety_stops());
+    assert_eq!(sim.bridge.counters().watchdog_cycles, 0);
+    assert!(
+        !sim.events
+            .iter()
+            .any(|e| matches!(e, Event::CommandStale { .. }))
+    );
+    assert_eq!(sim.bridge.session_id(), s);
+    assert!(sim.bridge.arming());
+    // The controller sees the session, and the drives Ready, in every joint status.
+    assert!(sim.statuses[n0..].iter().all(|st| st.session_id == s));
+    let last = sim.statuses.last().unwrap();
+    assert!(last.drive_state.iter().all(|&d| d == DriveSummary::Ready));
+    // The first command: Operation Enabled at its SYNC, its torque from the next one.
+    sim.tau = Some(vec![1.0; 4]);
+    let t1 = sim.now.add_micros(1000);
+    sim.run_ms(3);
+    assert!(sim.events.contains(&Event::FirstCommand {
+        session_id: s,
+        waited_us: 401_000
+    }));
+    assert!(!sim.bridge.arming());
+    assert_eq!(controlwords_at(&sim, t1), all_at(cw::ENABLE_OPERATION));
+    assert_eq!(rpdo_at(&sim, t1), Some((cw::ENABLE_OPERATION, 0)));
+    assert_eq!(
+        rpdo_at(&sim, t1.add_micros(1000)),
+        Some((cw::ENABLE_OPERATION, 500))
+    );
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::OperationEnabled)
+    );
+    let applied: Vec<i16> = sim
+        .joints
+        .iter()
+        .map(|j| j.drive.applied_torque_permille())
+        .collect();
+    assert_eq!(applied, vec![500, -500, 250, -500]);
+}
+
+#[test]
+fn a_zero_torque_first_command_enables_too() {
+    let mut sim = Sim::new();
+    sim.boot();
+    let s = sim.arm_only();
+    sim.run_ms(50);
+    let z = Command {
+        seq: 1,
+        session_id: s,
+        mode: Mode::ZeroTorque,
+        tau_motor: &[1.0; 4],
+    };
+    sim.bridge.handle_command(sim.now, &z).unwrap();
+    sim.run_ms(2);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::OperationEnabled)
+    );
+    assert!(
+        sim.joints
+            .iter()
+            .all(|j| j.drive.applied_torque_permille() == 0)
+    );
+}
+
+#[test]
+fn no_command_within_the_arming_timeout_disarms_without_a_latch_and_a_new_arm_works() {
+    let mut sim = Sim::new();
+    assert_eq!(sim.bridge.config().timeouts.arming_timeout_ms, 500);
+    sim.boot();
+    let t_arm = sim.now;
+    let s = sim.arm_only();
+    sim.run_ms(500);
+    // 500 ms after ARM is not older than the timeout yet.
+    assert_eq!(sim.bridge.session_id(), s);
+    sim.run_ms(1);
+    assert!(sim.events.contains(&Event::ArmTimedOut {
+        session_id: s,
+        waited_us: 501_000
+    }));
+    assert_eq!(sim.bridge.session_id(), 0);
+    assert_eq!(sim.bridge.latched(), None);
+    assert!(sim.safety_stops().is_empty(), "{:?}", sim.safety_stops());
+    assert_eq!(
+        controlwords_at(&sim, t_arm.add_micros(501_000)),
+        all_at(cw::DISABLE_VOLTAGE)
+    );
+    assert!(rpdos_since(&sim, t_arm).iter().all(|&(_, t)| t == 0));
+    let c = sim.bridge.counters();
+    assert_eq!(
+        (c.arm_timeouts, c.safety_stops, c.watchdog_cycles),
+        (1, 0, 0)
+    );
+    sim.run_ms(3);
+    assert!(
+        all_states(&sim)
+            .iter()
+            .all(|&s| s == State::SwitchOnDisabled)
+    );
+    assert_eq!(sim.statuses.last().unwrap().session_id, 0);
+    let r = sim
+        .bridge
+        .poll_bridge_status(sim.now.add_micros(1_000_000))
+        .unwrap();
+    assert_eq!(
+        (r.latched, r.session_id, r.counters.arm_timeouts),
+        (None, 0, 1)
+    );
+    // Nothing latched: a new ARM works at once, and its commands give torque.
+    assert_eq!(sim.arm(), s + 1);
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(2);
+    assert_eq!(sim.joints[0].drive.applied_torque_permille(), 500);
+    assert_eq!(sim.bridge.counters().arm_timeouts, 1);
+}
+
+#[test]
+fn the_watchdog_runs_from_the_first_command_as_in_a_running_session() {
+    let mut sim = Sim::new();
+    sim.boot();
+    sim.arm_only();
+    sim.run_ms(300);
+    // One command, then none.
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(1);
+    let last_cmd = sim.now;
+    sim.tau = None;
+    sim.run_ms(8);
+    let at = |ms: u64| rpdo_at(&sim, last_cmd.add_micros(ms * 1000)).unwrap();
+    let eo = cw::ENABLE_OPERATION;
+    // The command's own SYNC enables; ages 1..3 ms carry its torque, 4 and 5 ms zero torque,
+    // older than watchdog_quick_stop_us (5 ms) a quick stop.
+    let got: Vec<_> = (0..=6).map(at).collect();
+    assert_eq!(
+        got,
+        vec![
+            (eo, 0),
+            (eo, 500),
+            (eo, 500),
+            (eo, 500),
+            (eo, 0),
+            (eo, 0),
+            (cw::QUICK_STOP, 0)
+        ]
+    );
+    assert_eq!(sim.safety_stops(), vec![Trip::Watchdog]);
+    assert!(sim.events.contains(&Event::CommandStale { age_us: 4000 }));
+    assert_eq!(sim.bridge.counters().watchdog_cycles, 2);
+    assert_eq!(sim.bridge.counters().arm_timeouts, 0);
+}
+
+#[test]
+fn arm_during_a_session_is_refused_and_repeated_arms_cannot_hold_torque() {
+    let mut sim = Sim::new();
+    let s = sim.boot_and_arm();
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(3);
+    let last_cmd = sim.now;
+    // The controller stops; ARM comes every 2 ms, more often than watchdog_us.
+    sim.tau = None;
+    let mut refusals = Vec::new();
+    for _ in 0..10 {
+        refusals.push(sim.bridge.handle_operator(sim.now, Operator::Arm));
+        sim.run_ms(2);
+    }
+    // Refused while the session runs (ARMs at 0, 2 and 4 ms), then latched by the watchdog
+    // of that session, which the ARMs did not restart.
+    assert_eq!(
+        refusals[..3],
+        [Err(OperatorRefused::AlreadyArmed { session_id: s }); 3]
+    );
+    assert!(
+        refusals[3..]
+            .iter()
+            .all(|r| *r == Err(OperatorRefused::Latched(Trip::Watchdog))),
+        "{refusals:?}"
+    );
+    assert_eq!(sim.bridge.counters().arms_refused, 10);
+    let at = |ms: u64| rpdo_at(&sim, last_cmd.add_micros(ms * 1000)).unwrap();
+    let eo = cw::ENABLE_OPERATION;
+    assert_eq!(
+        (1..=6).map(at).collect::<Vec<_>>(),
+        vec![
+            (eo, 500),
+            (eo, 500),
+            (eo, 500),
+            (eo, 0),
+            (eo, 0),
+            (cw::QUICK_STOP, 0)
+        ]
+    );
+    assert!(
+        sim.torques_since(last_cmd.add_micros(4000))
+            .iter()
+            .all(|&t| t == 0)
+    );
+    assert_eq!(sim.safety_stops(), vec![Trip::Watchdog]);
+    // The session kept its id until the trip ended it.
+    let ids: Vec<i64> = sim
+        .statuses
+        .iter()
+        .rev()
+        .take(20)
+        .map(|st| st.session_id)
+        .collect();
+    assert!(ids.iter().all(|&i| i == s || i == 0), "{ids:?}");
+}
+
+#[test]
+fn an_arm_refused_part_way_leaves_no_session_state_and_no_torque() {
+    let mut sim = Sim::new();
+    sim.boot_and_arm();
+    sim.tau = Some(vec![1.0; 4]);
+    sim.run_ms(3);
+    // The drives are reset under a commanding controller; bus b's node 1 does not answer.
+    sim.joints[2].drive.set_silent(true);
+    sim.bridge.start(sim.now);
+    sim.run_ms(20);
+    assert!(!sim.bridge.all_operational());
+    let t = sim.now;
+    // Bus a's drives are ready, bus b's are not: refused at bus 1, after bus 0 was armed.
+    assert_eq!(
+        sim.bridge.handle_operator(sim.now, Operator::Arm),
+        Err(OperatorRefused::Drive {
+            bus: 1,
+            err: ArmError::NotOperational(1)
+        })
+    );
+    sim.run_ms(5);
+    assert_eq!(sim.bridge.session_id(), 0);
+    assert!(!sim.bridge.arming());
+    let bus_a: Vec<_> = sim
+        .sent
+        .iter()
+        .filter(|(at, b, f)| *at > t && *b == 0 && (0x201..=0x202).contains(&f.id()))
+        .map(|(_, _, f)| u16::from_le_bytes([f.data()[0], f.data()[1]]))
+        .collect();
+    assert_eq!(bus_a, vec![cw::DISABLE_VOLTAGE; 10]);
+    for st in sim.statuses.iter().filter(|st| st.sync_at > t) {
+        assert_eq!(
+            (st.session_id, st.command_seq),
+            (0, -1),
+            "no session, no last seq"
+        );
+        // Bus b sends no RPDO while it boots: only bus a's joints have a torque this cycle.
+        assert_eq!(st.tau_commanded[..2], [0.0; 2], "{st:?}");
+    }
+    assert_eq!(sim.bridge.counters().arms_refused, 1);
+    // Every drive back: a new ARM holds zero torque until its first command, whatever the
+    // last session commanded.
+    sim.joints[2].drive.set_silent(false);
+    sim.run_ms(300);
+    sim.bridge
+        .handle_operator(sim.now, Operator::FaultReset)
+        .unwrap();
+    sim.bridge.start(sim.now);
+    sim.run_ms(20);
+    assert!(sim.bridge.all_operational(), "{:?}", sim.events);
+    let t = sim.now;
+    sim.arm_only();
+    sim.run_ms(20);
+    assert!(rpdos_since(&sim, t).iter().all(|&(_, tq)| tq == 0));
+    assert!(
+        all_states(&sim).iter().all(|&s| s == State::SwitchedOn),
+        "{:?}",
+        all_states(&sim)
+    );
+}

@@ -1,15 +1,16 @@
 //! The 1 kHz path of the Bridge (command, cycle, frames in and out, joint and bridge status,
-//! events) does not allocate once booted and armed, nor when a feedback loss trips the latch.
+//! events) does not allocate once booted and armed, nor when a feedback loss trips the latch,
+//! nor through ARM, the arming phase, the first command and the arming timeout.
 
 mod common;
 
 use canopen::Instant;
 use canopen::bus::{CanBus, MemPort};
 use canopen::drive::PlantFeedback;
-use hil_bridge::{Bridge, Command, Event, Mode};
+use hil_bridge::{Bridge, Command, Event, Mode, Operator};
 
-/// One cycle as the binary runs it; returns (joint status out, bridge status out, frames sent,
-/// a safety stop reported).
+/// One cycle as the binary runs it (a command first unless `tau` is None); returns (joint
+/// status out, bridge status out, frames sent, a safety stop reported).
 fn cycle_once(
     bridge: &mut Bridge,
     ports: &mut [MemPort],
@@ -17,7 +18,7 @@ fn cycle_once(
     now: Instant,
     k: i64,
     session: i64,
-    tau: &[f64],
+    tau: Option<&[f64]>,
 ) -> (bool, bool, u64, bool) {
     let mut frames = 0;
     for (i, j) in joints.iter_mut().enumerate() {
@@ -28,13 +29,15 @@ fn cycle_once(
         });
         j.drive.handle_timeout(now);
     }
-    let c = Command {
-        seq: 1_000_000 + k,
-        session_id: session,
-        mode: Mode::Torque,
-        tau_motor: tau,
-    };
-    let _ = bridge.handle_command(now, &c);
+    if let Some(tau) = tau {
+        let c = Command {
+            seq: 1_000_000 + k,
+            session_id: session,
+            mode: Mode::Torque,
+            tau_motor: tau,
+        };
+        let _ = bridge.handle_command(now, &c);
+    }
     bridge.handle_timeout(now);
     bridge.cycle(now);
     loop {
@@ -90,7 +93,7 @@ fn cycle_path_does_not_allocate() {
     let allocs = alloc_counter::count(|| {
         for k in 0..2000i64 {
             now = now.add_micros(1000);
-            let (s, r, f, _) = cycle_once(bridge, ports, joints, now, k, session, &tau);
+            let (s, r, f, _) = cycle_once(bridge, ports, joints, now, k, session, Some(&tau));
             statuses += s as u32;
             reports += r as u32;
             frames += f;
@@ -108,7 +111,7 @@ fn cycle_path_does_not_allocate() {
     let allocs = alloc_counter::count(|| {
         for k in 2000..2050i64 {
             now = now.add_micros(1000);
-            let (.., stopped) = cycle_once(bridge, ports, joints, now, k, session, &tau);
+            let (.., stopped) = cycle_once(bridge, ports, joints, now, k, session, Some(&tau));
             if stopped && stopped_at.is_none() {
                 stopped_at = Some(k - 2000);
             }
@@ -118,4 +121,53 @@ fn cycle_path_does_not_allocate() {
     // Cycle 0 is the first unanswered SYNC; cycle 10 closes the tenth.
     assert_eq!(stopped_at, Some(10));
     assert_eq!(bridge.counters().safety_stops, 1);
+}
+
+#[test]
+fn arming_path_does_not_allocate() {
+    let mut sim = common::Sim::new();
+    sim.boot();
+    let common::Sim {
+        bridge,
+        ports,
+        joints,
+        now,
+        ..
+    } = &mut sim;
+    let mut now = *now;
+    let tau = [0.3, -0.2, 0.5, 0.1];
+    let mut k = 0i64;
+    let mut run = |bridge: &mut Bridge, cycles: i64, session: i64, tau: Option<&[f64]>| {
+        for _ in 0..cycles {
+            now = now.add_micros(1000);
+            k += 1;
+            cycle_once(bridge, ports, joints, now, k, session, tau);
+        }
+        now
+    };
+    let (mut enabled, mut timeouts) = (false, 0);
+    let allocs = alloc_counter::count(|| {
+        // ARM, 100 cycles held in Switched On, then the first command and 20 cycles of torque.
+        let at = run(bridge, 0, 0, None);
+        let session = bridge.handle_operator(at, Operator::Arm).unwrap();
+        run(bridge, 100, session, None);
+        run(bridge, 20, session, Some(&tau));
+        enabled = bridge.all_enabled();
+        // DISARM, ARM again and no command: the arming timeout ends the session.
+        let at = run(bridge, 0, 0, None);
+        bridge.handle_operator(at, Operator::Disarm).unwrap();
+        run(bridge, 5, 0, None);
+        let at = run(bridge, 0, 0, None);
+        let session = bridge.handle_operator(at, Operator::Arm).unwrap();
+        run(bridge, 510, session, None);
+        timeouts = bridge.counters().arm_timeouts;
+    });
+    assert_eq!(
+        allocs, 0,
+        "allocations through ARM, first command and arming timeout"
+    );
+    assert!(enabled);
+    assert_eq!(timeouts, 1);
+    assert_eq!(bridge.session_id(), 0);
+    assert_eq!(bridge.latched(), None);
 }

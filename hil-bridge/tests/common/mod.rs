@@ -216,12 +216,21 @@ impl Sim {
         assert!(self.bridge.all_operational(), "{:?}", self.events);
     }
 
-    pub fn arm(&mut self) -> i64 {
+    /// ARM with no command yet: the session waits for its first command (`tau` None).
+    pub fn arm_only(&mut self) -> i64 {
         let s = self
             .bridge
             .handle_operator(self.now, Operator::Arm)
             .unwrap();
         self.seq = 0;
+        self.tau = None;
+        s
+    }
+
+    /// ARM, then zero-torque commands in the session (as the controller sends them) until
+    /// every drive is in Operation Enabled.
+    pub fn arm(&mut self) -> i64 {
+        let s = self.arm_only();
         self.tau = Some(vec![0.0; self.joints.len()]);
         self.run_ms(6);
         assert!(self.bridge.all_enabled(), "{:?}", self.events);
