@@ -170,8 +170,10 @@ impl Probe {
             .publish(channels::HIL_JOINT_COMMAND, &c)
             .expect("publish");
     }
-    /// ARM, repeated until every drive reports ENABLED in a session; feeds the watchdog with
-    /// zero torque while the drives walk to Operation Enabled.
+    /// ARM, repeated every 200 ms until every drive reports ENABLED in a session (the bridge
+    /// refuses an ARM while a session is open). Sends a zero-torque command in the session as
+    /// soon as a status shows it: the bridge holds the drives in Switched On until the first
+    /// one, and runs its watchdog from then on.
     fn arm(&mut self, within: Duration) -> Option<i64> {
         let period = Duration::from_millis(1);
         let t = Instant::now();
