@@ -129,19 +129,7 @@ impl Drop for RtThrottleOff {
 /// Returns the CPU chosen, `None` when the affinity could not be read (then `cmd` is unchanged).
 pub(crate) fn pin_to_one_cpu(cmd: &mut Command) -> Option<usize> {
     static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity only writes into it.
-    let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
-    // SAFETY: the pointer and size describe `allowed`.
-    let ok =
-        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) }
-            == 0;
-    if !ok {
-        return None;
-    }
-    let cpus: Vec<usize> = (0..libc::CPU_SETSIZE as usize)
-        // SAFETY: `c` is below CPU_SETSIZE.
-        .filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) })
-        .collect();
+    let cpus = allowed_cpus()?;
     let n = std::num::NonZeroUsize::new(cpus.len())?;
     let k = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % n.get();
     let cpu = cpus[cpus.len() - 1 - k];
@@ -160,6 +148,45 @@ pub(crate) fn pin_to_one_cpu(cmd: &mut Command) -> Option<usize> {
         });
     }
     Some(cpu)
+}
+
+/// CPUs the calling thread may run on.
+fn allowed_cpus() -> Option<Vec<usize>> {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; sched_getaffinity only writes into it.
+    let mut allowed: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    // SAFETY: the pointer and size describe `allowed`.
+    let ok =
+        unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut allowed) }
+            == 0;
+    ok.then(|| {
+        (0..libc::CPU_SETSIZE as usize)
+            // SAFETY: `c` is below CPU_SETSIZE.
+            .filter(|&c| unsafe { libc::CPU_ISSET(c, &allowed) })
+            .collect()
+    })
+}
+
+/// The CPU the first [`pin_to_one_cpu`] of this process picks: the last one allowed.
+pub(crate) fn last_allowed_cpu() -> Option<usize> {
+    allowed_cpus()?.last().copied()
+}
+
+/// Keeps the calling thread, and the threads and processes it starts from now on, off `cpu`
+/// (the guest's), when another CPU is allowed. Returns whether it did.
+pub(crate) fn avoid_cpu(cpu: usize) -> bool {
+    let Some(cpus) = allowed_cpus() else {
+        return false;
+    };
+    // SAFETY: as in allowed_cpus.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let mut any = false;
+    for c in cpus.into_iter().filter(|&c| c != cpu) {
+        // SAFETY: `c` is below CPU_SETSIZE.
+        unsafe { libc::CPU_SET(c, &mut set) };
+        any = true;
+    }
+    // SAFETY: the pointer and size describe `set`.
+    any && unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) } == 0
 }
 
 /// Steal time of `cpu` (all CPUs for `None`) from /proc/stat: time the hypervisor ran

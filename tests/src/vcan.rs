@@ -118,6 +118,43 @@ pub struct VcanOptions {
     pub backend: Backend,
     /// UML kernel binary; `None`: `$HIL_UML_KERNEL`, else `/usr/bin/linux.uml`, `/usr/bin/linux`.
     pub uml_kernel: Option<PathBuf>,
+    /// Where the machine's LCM multicast goes (see [`LcmNet`]).
+    pub lcm: LcmNet,
+}
+
+/// The LCM network of a vcan machine.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum LcmNet {
+    /// Multicast on the machine's own `lo`: a fresh namespace natively, the guest's `lo` in
+    /// UML. Nothing outside the machine hears it.
+    #[default]
+    Own,
+    /// Shared with the caller, which must itself run in a private network namespace (the
+    /// bench's): natively the command runs in that namespace, its vcan interfaces made there;
+    /// in UML the guest's `vec0` is attached to the caller's tap device `tap` and holds
+    /// [`LINK_GUEST_ADDR`], with multicast routed over it. [`link_host_setup`] makes the
+    /// caller's side; LCM then uses [`LINK_LCM_URL`] on both sides.
+    Shared { tap: String },
+}
+
+/// The caller's end of the [`LcmNet::Shared`] link (link-local; it exists only in the
+/// caller's namespace).
+pub const LINK_HOST_ADDR: &str = "169.254.76.1/24";
+/// The guest's end of the [`LcmNet::Shared`] link.
+pub const LINK_GUEST_ADDR: &str = "169.254.76.2/24";
+/// LCM across the link: TTL 1, since a multicast datagram with TTL 0 never leaves its
+/// sender's kernel. The namespace routes nothing but this link, so TTL 1 reaches only the guest.
+pub const LINK_LCM_URL: &str = "udpm://239.255.76.67:7667?ttl=1";
+
+/// Shell lines that make the caller's end of an [`LcmNet::Shared`] link to a UML guest in the
+/// current (private) network namespace: `lo` up, the tap device `tap` with
+/// [`LINK_HOST_ADDR`], and multicast routed over it.
+pub fn link_host_setup(tap: &str) -> String {
+    format!(
+        "ip link set lo up && ip tuntap add {tap} mode tap && \
+         ip addr add {LINK_HOST_ADDR} dev {tap} && ip link set {tap} up && \
+         ip route add 224.0.0.0/4 dev {tap}"
+    )
 }
 
 impl Default for VcanOptions {
@@ -130,6 +167,7 @@ impl Default for VcanOptions {
             rt_priority: None,
             backend: Backend::Auto,
             uml_kernel: None,
+            lcm: LcmNet::Own,
         }
     }
 }
@@ -166,16 +204,21 @@ pub struct VcanEnv {
     kind: Kind,
 }
 
+/// A Linux interface name that needs no shell quoting.
+fn ifname_ok(name: &str) -> bool {
+    let ok_chars = name
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
+    !name.is_empty() && name.len() <= 15 && ok_chars
+}
+
 fn validate(opts: &VcanOptions) -> Result<()> {
     let bad = |field, detail: String| Err(Error::InvalidOption { field, detail });
     if opts.interfaces.is_empty() {
         return bad("interfaces", "at least one interface is needed".into());
     }
     for (i, name) in opts.interfaces.iter().enumerate() {
-        let ok_chars = name
-            .bytes()
-            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-');
-        if name.is_empty() || name.len() > 15 || !ok_chars {
+        if !ifname_ok(name) {
             return bad(
                 "interfaces",
                 format!("{name:?}: want 1..=15 of [A-Za-z0-9_-] (Linux IFNAMSIZ)"),
@@ -195,6 +238,14 @@ fn validate(opts: &VcanOptions) -> Result<()> {
     }
     if opts.timeout.is_zero() {
         return bad("timeout", "must be positive".into());
+    }
+    if let LcmNet::Shared { tap } = &opts.lcm
+        && !ifname_ok(tap)
+    {
+        return bad(
+            "lcm",
+            format!("tap {tap:?}: want 1..=15 of [A-Za-z0-9_-] (Linux IFNAMSIZ)"),
+        );
     }
     Ok(())
 }
@@ -435,14 +486,21 @@ impl VcanEnv {
                 let script = self.script(&dir, cmd, &cwd, None, &[]);
                 let path = dir.write("run.sh", &script)?;
                 let log = dir.create("guest.log")?;
-                let mut c = Command::new("unshare");
-                c.arg("--net");
-                // SAFETY: getuid has no failure mode.
-                if unsafe { libc::getuid() } != 0 {
-                    c.arg("--map-root-user");
-                }
-                c.arg("/bin/sh")
-                    .arg(&path)
+                let mut c = match &self.opts.lcm {
+                    // The caller's own private namespace (see LcmNet::Shared).
+                    LcmNet::Shared { .. } => Command::new("/bin/sh"),
+                    LcmNet::Own => {
+                        let mut c = Command::new("unshare");
+                        c.arg("--net");
+                        // SAFETY: getuid has no failure mode.
+                        if unsafe { libc::getuid() } != 0 {
+                            c.arg("--map-root-user");
+                        }
+                        c.arg("/bin/sh");
+                        c
+                    }
+                };
+                c.arg(&path)
                     .stdin(Stdio::null())
                     .stdout(log.try_clone().map_err(|e| Error::io("guest.log", e))?)
                     .stderr(log);
@@ -479,8 +537,11 @@ impl VcanEnv {
                     .arg("con=null")
                     .arg("con0=fd:0,fd:1")
                     .arg(format!("uml_dir={}", dir.path().display()))
-                    .arg("umid=hil-vcan")
-                    .env_clear()
+                    .arg("umid=hil-vcan");
+                if let LcmNet::Shared { tap } = &self.opts.lcm {
+                    c.arg(format!("vec0:transport=tap,ifname={tap}"));
+                }
+                c.env_clear()
                     .env("PATH", "/usr/sbin:/usr/bin:/sbin:/bin")
                     .env("TMPDIR", &mem_path)
                     .stdin(Stdio::null())
@@ -592,8 +653,22 @@ impl VcanEnv {
                 s.push(b'\n');
             }
         }
-        s.extend_from_slice(LO_MULTICAST_SETUP.as_bytes());
-        s.extend_from_slice(b" || fail loopback multicast\n");
+        match (&self.opts.lcm, modules) {
+            (LcmNet::Own, _) => {
+                s.extend_from_slice(LO_MULTICAST_SETUP.as_bytes());
+                s.extend_from_slice(b" || fail loopback multicast\n");
+            }
+            (LcmNet::Shared { .. }, Some(_)) => s.extend_from_slice(
+                format!(
+                    "ip link set lo up && ip addr add {LINK_GUEST_ADDR} dev vec0 && \
+                     ip link set vec0 up && ip route add 224.0.0.0/4 dev vec0 \
+                     || fail lcm link vec0\n"
+                )
+                .as_bytes(),
+            ),
+            // Natively the caller's namespace already routes its multicast.
+            (LcmNet::Shared { .. }, None) => {}
+        }
         let mtu = if self.opts.fd { 72 } else { 16 };
         for name in &self.opts.interfaces {
             // Names are validated to [A-Za-z0-9_-], so they need no quoting.

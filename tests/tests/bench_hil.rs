@@ -1,9 +1,10 @@
-//! The bench end to end in the hil topology with the real processes: `controller` <-LCM->
-//! `hil-bridge` <-vcan0/vcan1-> `virtual-drives`, all in the vcan machine (the UML guest when
-//! the host kernel has no vcan), running the default scenario (Fig 12, constrained optimal
-//! KVS) for a few seconds. Checks that the drives boot and arm, the controller commands torque
-//! for the whole run, the bridge never quick-stops, the LCM log and the candump log are
-//! recorded and decode, the report is written, and the loop converges.
+//! The bench end to end in the hil topology with the real processes: `controller` (on the
+//! host) <-LCM over the tap link-> `hil-bridge` <-vcan0/vcan1-> `virtual-drives` (in the vcan
+//! machine: the UML guest when the host kernel has no vcan), running the default scenario
+//! (Fig 12, constrained optimal KVS) for a few seconds. Checks that the drives boot and arm,
+//! the controller commands torque for the whole run, the bridge never quick-stops, the LCM log
+//! (nothing lost at the recorder, no seq gap) and the candump log are recorded and decode, the
+//! report with the guest's timing floor is written, and the loop converges.
 //!
 //! The scenario's convergence and steady-error bounds (those of the sim topology and the
 //! lockstep Fig 12 test) are asserted on metrics recomputed from the raw log, and the arm must
@@ -45,6 +46,7 @@ fn release_bins() -> PathBuf {
         .args(["-p", "sim-plant", "--bin", "virtual-drives"])
         .args(["-p", "hil-bridge", "--bin", "hil-bridge"])
         .args(["-p", "controller", "--bin", "controller"])
+        .args(["-p", "hil-tests", "--bin", "can-floor"])
         .env("CARGO_TARGET_DIR", target)
         .output()
         .expect("running cargo build");
@@ -234,6 +236,30 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
     );
     let violations = sc.bounds.check(&r.metrics);
     assert!(violations.is_empty(), "{violations:?}\n{text}");
+    // The bench's own summary has the recorder's losses and the timing beside the floor.
+    let m = report::load_metrics(&a.run, &Default::default()).unwrap();
+    let rec = m.recorder.expect("recorder counts in summary.json");
+    assert_eq!(rec.dropped(), 0, "{rec:?}\n{text}");
+    assert_eq!(m.dropped_messages, 0, "seq gaps in the log\n{text}");
+    let t = m.timing.expect("timing against the floor in summary.json");
+    assert!(t.floor.cycles > 2900, "{:?}", t.floor);
+    assert_eq!(t.goals.len(), 2);
+    eprintln!(
+        "timing: missed {:.3} % (floor {:.3} %), command -> feedback p50/p99 {:.0}/{:.0} us \
+         (floor round trip {}/{} us); goals: {:?}",
+        100.0 * t.bridge.miss_rate(),
+        100.0 * t.floor.miss_rate,
+        t.bridge.cmd_to_feedback_p50_us,
+        t.bridge.cmd_to_feedback_p99_us,
+        t.floor.rtt_p50_us,
+        t.floor.rtt_p99_us,
+        t.goals
+            .iter()
+            .map(|g| (&g.name, g.pass))
+            .collect::<Vec<_>>()
+    );
+    let md = std::fs::read_to_string(a.run.join("summary.md")).unwrap();
+    assert!(md.contains("## Timing against the guest's floor"), "{md}");
     // The KVS reports a zero error while it holds (no reachable target): the bounds must not
     // pass on a law that stopped tracking.
     let late: Vec<_> = log
@@ -256,9 +282,8 @@ fn hil_bench_with_the_real_controller_converges_within_the_scenario_bounds() {
         .iter()
         .filter(|(_, c)| c.mode == lcmtypes::hil::JointCommand::TORQUE)
         .count();
-    // (The recorder is time-shared in the guest and drops some of the 1 kHz stream.)
     assert!(
-        torque > 1000,
+        torque as f64 > 0.9 * 1000.0 * DURATION_S,
         "{torque} torque commands recorded in {DURATION_S} s\n{text}"
     );
     assert_eq!(a.code, Some(0), "{text}");

@@ -446,8 +446,13 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
                 stats.events += 1;
             }
         }
-        // The answers go out first; the physics runs in the same wake-up, after them.
-        flush(&mut joints, &mut buses, &mut stats);
+        // The answers go out first; the physics runs in the same wake-up, after them. At the
+        // master's own priority (the bench's), the yield lets it take every bus's answers in
+        // one wake-up before the physics: woken by the first bus's answers at a higher
+        // priority, it would preempt the second bus's send.
+        if flush(&mut joints, &mut buses, &mut stats) > 0 {
+            std::thread::yield_now();
+        }
         if mask & lcm_bit != 0
             && let Some(l) = &mut listener
         {
@@ -464,6 +469,10 @@ fn run(args: Args, mut injections: Vec<Injection>) -> anyhow::Result<()> {
             // the grid restarts rather than rush to catch up.
             let mut k = 0;
             while now >= next_step && steps_done < steps && k < MAX_CATCH_UP {
+                if k > 0 {
+                    // Catching up after a stall: a master at this priority runs between steps.
+                    std::thread::yield_now();
+                }
                 // The brakes hold the arm while no power stage is on (boot, before ARM, after
                 // a stop); once one is, the unpowered drives apply zero torque.
                 if joints.iter().any(|j| j.drive.state().is_powered()) {
@@ -603,7 +612,10 @@ fn feed(j: &mut Joint, plant: &Plant) {
 }
 
 /// Sends what the drives queued, one `sendmmsg` per bus.
-fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
+/// Sends every drive's pending frames, one batch per bus; returns how many were given to the
+/// buses.
+fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) -> usize {
+    let mut total = 0;
     for (b, bus) in buses.iter_mut().enumerate() {
         let mut batch = [Frame::error(0, &[]); BATCH];
         let mut k = 0;
@@ -620,7 +632,9 @@ fn flush(joints: &mut [Joint], buses: &mut [CanLinux], stats: &mut LoopStats) {
         if k > 0 {
             stats.tx_dropped += (k - bus.send_batch(&batch[..k]).unwrap_or(0)) as u64;
         }
+        total += k;
     }
+    total
 }
 
 /// Takes the injections LCM delivered; a bad one is reported and skipped, never fatal.

@@ -18,7 +18,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use scenario::{BenchScenario, Topology};
-use supervise::{ArmWhen, Outcome, Plan, ProcSpec};
+use supervise::{ArmWhen, FloorRun, GuestPlan, Outcome, Plan, ProcSpec};
 
 /// The scenario `bench` runs without arguments.
 pub const DEFAULT_SCENARIO: &str = "m16ib_constrained";
@@ -27,8 +27,12 @@ pub const PLAN_JSON: &str = "plan.json";
 pub const RUN_LOG: &str = "run.lcm";
 /// The CAN traffic of a hil run, `candump -L` format, written by hil-bridge.
 pub const CANDUMP_LOG: &str = "candump.log";
-/// The progress lines of a hil run, written in the guest and printed by the outer bench.
-pub const PROGRESS_LOG: &str = "progress.log";
+/// The tap device of the bench's namespace that carries LCM to and from the UML guest.
+pub const GUEST_TAP: &str = "hiltap0";
+/// Where hil-bridge writes its candump inside a UML guest (the guest's own tmpfs).
+const GUEST_CANDUMP: &str = "/dev/shm/hil-candump.log";
+/// Seconds of the guest's floor probe (`can-floor`) before its processes start.
+pub const FLOOR_SECONDS: f64 = 3.0;
 
 /// The repository's `scenarios/` directory (where scenario names are looked up).
 pub fn scenarios_dir() -> PathBuf {
@@ -106,6 +110,7 @@ pub fn binaries(t: Topology) -> &'static [(&'static str, &'static str)] {
             ("sim-plant", "virtual-drives"),
             ("hil-bridge", "hil-bridge"),
             ("controller", "controller"),
+            ("hil-tests", "can-floor"),
         ],
     }
 }
@@ -186,12 +191,14 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or_else(|_| p.to_owned());
     let s = |p: &Path| abs(p).to_string_lossy().into_owned();
     // Every process uses its default LCM URL (lcm::DEFAULT_URL, udpm on the isolated lo).
-    let url = lcm::DEFAULT_URL.to_string();
+    let mut url = lcm::DEFAULT_URL.to_string();
+    let mut guest_plan = None;
     let mut controller = ProcSpec {
         name: "controller".into(),
         program: bin("controller")?,
         args: vec![s(&controller_cfg)],
         after_joint_status: true,
+        in_guest: false,
     };
     let (procs, arm_when) = match topology {
         Topology::Sim => (
@@ -201,6 +208,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                     program: bin("sim-plant")?,
                     args: vec![s(&sc.plant)],
                     after_joint_status: false,
+                    in_guest: false,
                 },
                 controller,
             ],
@@ -221,12 +229,18 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
             } else {
                 bridge_cfg
             };
-            // Priorities as in the hil-bridge vcan tests: the drives (the plant) above the
-            // bridge above the controller, all above the time-shared recorder.
-            // Every LCM message costs each receiving process ~5 syscalls in the guest (~40 us):
-            // the estimate and reference go out at 250 Hz, the truth at 100 Hz. The bridge
-            // stamps joint status in host time, virtual-drives its camera in simulated time:
-            // the controller places frames by arrival minus their own latency.
+            if guest {
+                // The link to the guest needs TTL 1 (see vcan::LINK_LCM_URL).
+                url = crate::vcan::LINK_LCM_URL.to_string();
+            }
+            let lcm_url = ["--lcm-url".to_string(), url.clone()];
+            // The controller, with its QP worker, runs on the host's other CPU, as on a lab PC;
+            // only the bridge and the drives sit in the vcan machine, both SCHED_FIFO 70; on
+            // the host the controller above the time-shared recorder. Every LCM message costs each receiving process in the guest ~5
+            // syscalls (~40 us): the estimate and reference go out at 250 Hz, the truth at
+            // 100 Hz. The bridge stamps joint status in the guest's clock, virtual-drives its
+            // camera in the plant's: the controller places frames by arrival minus their own
+            // latency.
             controller.args.extend(
                 [
                     "--rt-priority",
@@ -238,45 +252,75 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                 ]
                 .map(String::from),
             );
+            controller.args.extend(lcm_url.clone());
+            let mut drives_args = vec![
+                s(&sc.plant),
+                "--ifaces".into(),
+                "vcan0,vcan1".into(),
+                // The guest freezes whole for tens of ms when the host is busy
+                // (see GUEST_WATCHDOG_US); the drives' default SYNC-loss limit of 3 cycles
+                // trips on that.
+                "--sync-loss-cycles".into(),
+                "100".into(),
+                // The bridge's priority: woken by the first bus's answers from above, it
+                // would preempt the second bus's (virtual-drives yields after answering).
+                "--rt-priority".into(),
+                "70".into(),
+                "--truth-every".into(),
+                "10".into(),
+            ];
+            drives_args.extend(lcm_url.clone());
+            // In a UML guest the candump goes to the guest's tmpfs and is copied out at the
+            // end: writes through hostfs stall the whole guest.
+            let candump = if guest {
+                PathBuf::from(GUEST_CANDUMP)
+            } else {
+                run_dir.join(CANDUMP_LOG)
+            };
+            let mut bridge_args = vec![
+                s(&bridge_cfg),
+                // The bridge records the bus itself: a candump process would cost a syscall
+                // per frame in the UML guest. It sees every frame (it is the only master; the
+                // drives only answer it).
+                "--candump".into(),
+                candump.to_string_lossy().into_owned(),
+                "--rt-priority".into(),
+                "70".into(),
+                // Each SYNC follows the controller's command: 60 s beside a busy host,
+                // command -> feedback p50 337 us vs 497 on the bridge's own grid, missed
+                // slots 1.5 % vs 4.3 %.
+                "--sync-on-command".into(),
+            ];
+            bridge_args.extend(lcm_url);
+            guest_plan = Some(GuestPlan {
+                uml: guest,
+                tap: GUEST_TAP.into(),
+                floor: Some(FloorRun {
+                    program: bin("can-floor")?,
+                    seconds: FLOOR_SECONDS,
+                }),
+                timeout_s: duration_s + 20.0 + FLOOR_SECONDS + 60.0,
+                copy_out: if guest {
+                    vec![(candump, run_dir.join(CANDUMP_LOG))]
+                } else {
+                    Vec::new()
+                },
+            });
             (
                 vec![
                     ProcSpec {
                         name: "virtual-drives".into(),
                         program: bin("virtual-drives")?,
-                        // The UML guest freezes whole for 40-55 ms when the host is busy
-                        // (see GUEST_WATCHDOG_US); the drives' default SYNC-loss limit of 3
-                        // cycles, and 50, trip on that.
-                        args: vec![
-                            s(&sc.plant),
-                            "--ifaces".into(),
-                            "vcan0,vcan1".into(),
-                            "--sync-loss-cycles".into(),
-                            "100".into(),
-                            "--rt-priority".into(),
-                            "60".into(),
-                            "--truth-every".into(),
-                            "10".into(),
-                        ],
+                        args: drives_args,
                         after_joint_status: false,
+                        in_guest: true,
                     },
                     ProcSpec {
                         name: "hil-bridge".into(),
                         program: bin("hil-bridge")?,
-                        // The bridge records the bus itself: a candump process would cost a
-                        // syscall per frame in the UML guest. It sees every frame (it is the
-                        // only master; the drives only answer it).
-                        args: vec![
-                            s(&bridge_cfg),
-                            "--candump".into(),
-                            s(&run_dir.join(CANDUMP_LOG)),
-                            "--rt-priority".into(),
-                            "70".into(),
-                            // Each SYNC follows the controller's command: 60 s beside a busy
-                            // host, command -> feedback p50 337 us vs 497 on the bridge's own
-                            // grid, missed slots 1.5 % vs 4.3 %.
-                            "--sync-on-command".into(),
-                        ],
+                        args: bridge_args,
                         after_joint_status: false,
+                        in_guest: true,
                     },
                     controller,
                 ],
@@ -290,11 +334,13 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         log: run_dir.join(RUN_LOG),
         lcm_url: url,
         duration_s,
-        startup_timeout_s: 20.0,
+        startup_timeout_s: 20.0 + guest_plan.as_ref().map_or(0.0, |_| FLOOR_SECONDS),
         stop_grace_s: 2.0,
         arm_when,
         procs,
-        progress_file: (topology == Topology::Hil).then(|| run_dir.join(PROGRESS_LOG)),
+        progress_file: None,
+        guest: guest_plan,
+        await_controller_status: true,
     };
     let text = serde_json::to_string_pretty(&plan)?;
     std::fs::write(run_dir.join(PLAN_JSON), text)?;
@@ -350,135 +396,73 @@ fn guest_bridge_config(src: &Path, run_dir: &Path) -> anyhow::Result<PathBuf> {
     Ok(out)
 }
 
-/// Prints the complete lines of `path` past byte `from`; returns the new offset.
-fn print_new_lines(path: &Path, from: usize) -> usize {
-    let Ok(bytes) = std::fs::read(path) else {
-        return from;
-    };
-    let end = bytes
-        .get(from..)
-        .and_then(|b| b.iter().rposition(|c| *c == b'\n'))
-        .map_or(from, |i| from + i + 1);
-    if end > from {
-        print!("{}", String::from_utf8_lossy(&bytes[from..end]));
-        let _ = std::io::Write::flush(&mut std::io::stdout());
-    }
-    end
-}
-
-/// Runs the inner supervisor for `plan` in the topology's isolated environment and returns
-/// its outcome. Ctrl-C reaches the inner supervisor, which shuts down in order; this process
-/// only waits for it.
+/// Runs the inner supervisor for `plan` in a fresh network and PID namespace and returns its
+/// outcome: LCM on `lo` (sim, or hil where the host has vcan), or on a tap device that links
+/// the namespace to the UML guest of a hil run. Ctrl-C reaches the inner supervisor, which
+/// shuts down in order; this process only waits for it.
 pub fn execute(plan: &Plan, topology: Topology) -> anyhow::Result<Outcome> {
     let me = std::env::current_exe()?;
     let plan_path = plan.run_dir.join(PLAN_JSON);
     supervise::catch_stop_signals();
-    match topology {
-        Topology::Sim => {
-            let mut c = Command::new("unshare");
-            // --pid --fork --kill-child: the supervisor is PID 1 of a new PID namespace, so
-            // every process of the run dies with it whatever happens.
-            c.args(["--net", "--pid", "--fork", "--kill-child"]);
-            // SAFETY: getuid has no failure mode.
-            if unsafe { libc::getuid() } != 0 {
-                c.arg("--map-root-user");
+    let net_setup = match &plan.guest {
+        Some(g) if g.uml => crate::vcan::link_host_setup(&g.tap),
+        _ => crate::netns::LO_MULTICAST_SETUP.to_string(),
+    };
+    if let Some(g) = &plan.guest {
+        println!(
+            "bench: {} topology, vcan in {}",
+            topology.name(),
+            if g.uml {
+                "a UML guest (LCM over a tap link to it)"
+            } else {
+                "the bench's namespace"
             }
-            c.arg("/bin/sh")
-                .arg("-c")
-                .arg(format!(
-                    "{} && exec \"$@\"",
-                    crate::netns::LO_MULTICAST_SETUP
-                ))
-                .arg("sh")
-                .arg(&me)
-                .arg("supervise")
-                .arg(&plan_path);
-            // Own process group: a Ctrl-C reaches only this process, which forwards one SIGINT
-            // to the group (unshare ignores it, the supervisor shuts down in order).
-            c.process_group(0);
-            let mut child = c
-                .spawn()
-                .map_err(|e| anyhow::anyhow!("starting unshare (util-linux): {e}"))?;
-            let mut forwarded = false;
-            let st = loop {
-                // Woken by the child's exit or by a stop signal (then forwarded once).
-                if let Some(st) =
-                    supervise::wait_child_or_stop(&mut child, Duration::from_secs(60))?
-                {
-                    break st;
-                }
-                if supervise::stop_requested() && !forwarded {
-                    forwarded = true;
-                    if let Ok(pid) = libc::pid_t::try_from(child.id()) {
-                        // SAFETY: plain syscall to the process group we created.
-                        unsafe {
-                            libc::kill(-pid, libc::SIGINT);
-                        }
-                    }
-                }
-            };
-            if !plan.run_dir.join(supervise::OUTCOME_JSON).is_file() {
-                anyhow::bail!("the bench supervisor ended ({st}) without writing its outcome");
-            }
-        }
-        Topology::Hil => {
-            let opts = crate::vcan::VcanOptions {
-                timeout: Duration::from_secs_f64(plan.duration_s + plan.startup_timeout_s + 60.0),
-                rt_priority: Some(10),
-                ..Default::default()
-            };
-            let env = crate::vcan::VcanEnv::new(opts)?;
-            println!(
-                "bench: hil topology on the {} vcan backend",
-                env.backend_name()
-            );
-            // No host signal reaches the supervisor in the guest: on Ctrl-C, tell it through
-            // the run directory (see supervise::STOP_FILE). It then disarms (zero torque),
-            // stops the processes and ends, and the guest powers off.
-            let done = std::sync::atomic::AtomicBool::new(false);
-            let stop_file = plan.run_dir.join(supervise::STOP_FILE);
-            let _ = std::fs::remove_file(&stop_file);
-            let progress = plan.progress_file.clone();
-            let out = std::thread::scope(|s| {
-                s.spawn(|| {
-                    let mut shown = 0;
-                    let mut stop_sent = false;
-                    loop {
-                        let finished = done.load(std::sync::atomic::Ordering::SeqCst);
-                        if let Some(p) = &progress {
-                            shown = print_new_lines(p, shown);
-                        }
-                        if finished {
-                            break;
-                        }
-                        if supervise::stop_requested() && !stop_sent {
-                            stop_sent = true;
-                            if let Err(e) = std::fs::write(&stop_file, b"SIGINT\n") {
-                                eprintln!(
-                                    "bench: cannot stop the guest run: {}: {e}",
-                                    stop_file.display()
-                                );
-                            }
-                        }
-                        std::thread::sleep(Duration::from_millis(50));
-                    }
-                });
-                let out = env.run(
-                    &crate::Cmd::new(&me)
-                        .arg("supervise")
-                        .arg(&plan_path)
-                        .current_dir(&plan.run_dir),
-                );
-                done.store(true, std::sync::atomic::Ordering::SeqCst);
-                out
-            })?;
-            print!("{}", out.stdout_str());
-            eprint!("{}", out.stderr_str());
-        }
+        );
     }
+    let mut c = Command::new("unshare");
+    // --pid --fork --kill-child: the supervisor is PID 1 of a new PID namespace, so every
+    // process of the run (the UML guest too) dies with it whatever happens.
+    c.args(["--net", "--pid", "--fork", "--kill-child"]);
+    // SAFETY: getuid has no failure mode.
+    if unsafe { libc::getuid() } != 0 {
+        c.arg("--map-root-user");
+    }
+    c.arg("/bin/sh")
+        .arg("-c")
+        .arg(format!("{net_setup} && exec \"$@\""))
+        .arg("sh")
+        .arg(&me)
+        .arg("supervise")
+        .arg(&plan_path);
+    // Own process group: a Ctrl-C reaches only this process, which forwards one SIGINT to
+    // the group (unshare ignores it, the supervisor shuts down in order).
+    c.process_group(0);
+    let mut child = c
+        .spawn()
+        .map_err(|e| anyhow::anyhow!("starting unshare (util-linux): {e}"))?;
+    let mut forwarded = false;
+    let st = loop {
+        // Woken by the child's exit or by a stop signal (then forwarded once).
+        if let Some(st) = supervise::wait_child_or_stop(&mut child, Duration::from_secs(60))? {
+            break st;
+        }
+        if supervise::stop_requested() && !forwarded {
+            forwarded = true;
+            if let Ok(pid) = libc::pid_t::try_from(child.id()) {
+                // SAFETY: plain syscall to the process group we created.
+                unsafe {
+                    libc::kill(-pid, libc::SIGINT);
+                }
+            }
+        }
+    };
     let p = plan.run_dir.join(supervise::OUTCOME_JSON);
-    let text = std::fs::read_to_string(&p)
-        .map_err(|e| anyhow::anyhow!("{}: {e} (the supervisor did not finish)", p.display()))?;
+    let text = std::fs::read_to_string(&p).map_err(|e| {
+        anyhow::anyhow!(
+            "the bench supervisor ended ({st}) without writing {}: {e}",
+            p.display()
+        )
+    })?;
     Ok(serde_json::from_str(&text)?)
 }
 

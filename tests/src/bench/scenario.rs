@@ -68,8 +68,11 @@ pub struct Bounds {
     /// Approach angle to x [deg] bounds (Fig 7).
     pub max_approach_angle_deg: Option<f64>,
     pub min_approach_angle_deg: Option<f64>,
+    /// Seq gaps in the log plus messages the recorder lost at its socket.
     pub max_dropped_messages: Option<u64>,
     pub max_undecodable_messages: Option<u64>,
+    /// A hil run must meet the timing goals against its guest's floor (`report::timing`).
+    pub timing_goals: Option<bool>,
     pub max_qp_fallbacks: Option<i64>,
     /// Require the run to converge (default true when `max_convergence_time_s` is set).
     pub must_converge: Option<bool>,
@@ -302,11 +305,23 @@ impl Bounds {
                 v.push(format!("peak |tau|/limit {peak:?} not >= {b}"));
             }
         }
+        // Seq gaps in the log plus what the recorder saw the kernel drop.
+        let lost = m.recorder.map_or(0, |r| r.dropped());
         if let Some(b) = self
             .max_dropped_messages
-            .filter(|b| m.dropped_messages > *b)
+            .filter(|b| m.dropped_messages + lost > *b)
         {
-            v.push(format!("{} dropped messages > {b}", m.dropped_messages));
+            v.push(format!(
+                "{} dropped messages ({} seq gaps, {lost} lost at the recorder) > {b}",
+                m.dropped_messages + lost,
+                m.dropped_messages
+            ));
+        }
+        if self.timing_goals == Some(true) {
+            match &m.timing {
+                Some(t) => v.extend(t.unmet().into_iter().map(|g| format!("timing goal: {g}"))),
+                None => v.push("timing goals: no floor or bridge stats in the run".into()),
+            }
         }
         if let Some(b) = self
             .max_undecodable_messages

@@ -15,10 +15,11 @@ use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicI32, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
+pub use crate::report::metrics::RecorderCounts;
 use lcm::log::LogWriter;
+use lcm::udpm_rx::{UdpmRx, UdpmUrl};
 use lcmtypes::Message;
 use lcmtypes::channels as ch;
 use lcmtypes::hil::{
@@ -44,6 +45,35 @@ pub struct ProcSpec {
     pub args: Vec<String>,
     /// Start it only once the plant side publishes joint status (the controller).
     pub after_joint_status: bool,
+    /// Runs in the vcan machine of [`Plan::guest`] (hil: the bridge and the drives).
+    #[serde(default)]
+    pub in_guest: bool,
+}
+
+/// The vcan machine of a hil run: a UML guest (or, where the host has vcan, the bench's own
+/// namespace) holding what must sit behind SocketCAN.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GuestPlan {
+    /// A UML guest; else the host has vcan and the bench's namespace holds the interfaces.
+    pub uml: bool,
+    /// The tap device of the bench's namespace that carries LCM to a UML guest
+    /// ([`crate::vcan::LcmNet::Shared`]).
+    pub tap: String,
+    /// The floor probe run in the machine before its processes start.
+    pub floor: Option<FloorRun>,
+    /// Hard limit of the machine's run, boot included [s].
+    pub timeout_s: f64,
+    /// Files the guest's processes wrote to its own tmpfs, copied out (from, to) after they
+    /// stopped.
+    #[serde(default)]
+    pub copy_out: Vec<(PathBuf, PathBuf)>,
+}
+
+/// The guest's own 1 kHz floor: `can-floor` (a bare loop plus a CAN echo) for `seconds`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FloorRun {
+    pub program: PathBuf,
+    pub seconds: f64,
 }
 
 /// Everything the inner supervisor needs; written as JSON by the outer bench.
@@ -63,6 +93,13 @@ pub struct Plan {
     /// terminal only when the guest ends; the outer bench prints this file as it grows).
     #[serde(default)]
     pub progress_file: Option<PathBuf>,
+    /// Start the processes marked [`ProcSpec::in_guest`] in this vcan machine.
+    #[serde(default)]
+    pub guest: Option<GuestPlan>,
+    /// Arm only after the controller's first HIL_CONTROLLER_STATUS (its law is built and its
+    /// loop runs); stand-ins that publish none are armed after [`ARM_AFTER_QUIET`].
+    #[serde(default)]
+    pub await_controller_status: bool,
 }
 
 /// How the run ended, written to `<run_dir>/outcome.json` for the outer bench.
@@ -78,6 +115,9 @@ pub struct Outcome {
     pub events_logged: u64,
     /// Exit status of each process as it stopped: code, or 128 + signal.
     pub exits: Vec<(String, i32)>,
+    /// What the recorder lost at its socket.
+    #[serde(default)]
+    pub recorder: RecorderCounts,
 }
 
 pub const OUTCOME_JSON: &str = "outcome.json";
@@ -258,20 +298,131 @@ impl StopCheck {
     }
 }
 
-/// What the LCM handler records and the progress line shows.
+/// What the recorder takes off its own socket, writes to the log, and the supervisor and the
+/// progress line read.
 struct Recorder {
+    /// The recorder's own udpm socket: every datagram on the group, with the kernel's drop
+    /// count (`SO_RXQ_OVFL`), so drops are counted where they happen, not guessed from seq gaps.
+    rx: UdpmRx,
+    seen: Seen,
+}
+
+/// What has been recorded so far.
+struct Seen {
     log: LogWriter<std::io::BufWriter<File>>,
     write_error: Option<String>,
     events: u64,
     joint_status: u64,
     joint_commands: u64,
+    controller_status: u64,
     session_id: i64,
     error_norm_m: Option<f64>,
     overruns: i64,
     qp_fallbacks: i64,
     drives: Vec<DriveStatus>,
+    /// The latest bridge status (its latched safety stop names why a run failed).
+    bridge: Option<BridgeStatus>,
     /// A DISARM came back on the bus (ours): everything published before it is recorded.
     disarm_seen: bool,
+}
+
+/// Datagrams a recorder `recv` takes at once; the socket buffer holds the rest.
+const RECORDER_SLOTS: usize = 64;
+/// Kernel receive buffer the recorder asks for [bytes] (capped by `net.core.rmem_max`).
+const RECORDER_RCVBUF: i32 = 4 << 20;
+
+impl Recorder {
+    fn open(url: &str, log: &Path) -> Result<Self, String> {
+        let mut u = UdpmUrl::parse(url).map_err(|e| e.to_string())?;
+        u.recv_buf_size = Some(RECORDER_RCVBUF);
+        let rx = UdpmRx::open(&u, RECORDER_SLOTS)
+            .map_err(|e| format!("recorder socket on {url}: {e}"))?;
+        let log = LogWriter::create(log).map_err(|e| e.to_string())?;
+        Ok(Self {
+            rx,
+            seen: Seen {
+                log,
+                write_error: None,
+                events: 0,
+                joint_status: 0,
+                joint_commands: 0,
+                controller_status: 0,
+                session_id: 0,
+                error_norm_m: None,
+                overruns: 0,
+                qp_fallbacks: 0,
+                drives: Vec::new(),
+                bridge: None,
+                disarm_seen: false,
+            },
+        })
+    }
+
+    /// Records everything pending on the socket.
+    fn take(&mut self) -> Result<(), String> {
+        let seen = &mut self.seen;
+        self.rx
+            .recv_all(|channel, data| seen.record(channel, data))
+            .map(|_| ())
+            .map_err(|e| format!("recorder socket: {e}"))
+    }
+
+    /// The recorder's own losses so far.
+    fn counts(&self) -> RecorderCounts {
+        let c = self.rx.counters();
+        RecorderCounts {
+            messages: self.seen.events,
+            overflow: c.overflow,
+            fragments: c.fragments,
+            not_lcm: c.bad_magic + c.truncated + c.bad_channel,
+        }
+    }
+}
+
+impl Seen {
+    fn record(&mut self, channel: &str, data: &[u8]) {
+        if let Err(e) = self.log.write_event(now_us(), channel, data)
+            && self.write_error.is_none()
+        {
+            self.write_error = Some(e.to_string());
+        }
+        self.events += 1;
+        match channel {
+            ch::HIL_JOINT_COMMAND => self.joint_commands += 1,
+            ch::HIL_JOINT_STATUS => {
+                self.joint_status += 1;
+                if let Ok(s) = JointStatus::decode(data) {
+                    self.session_id = s.session_id;
+                }
+            }
+            ch::HIL_KVS_REFERENCE => {
+                if let Ok(k) = KvsReference::decode(data) {
+                    let e = &k.pose_error;
+                    self.error_norm_m = Some((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt());
+                }
+            }
+            ch::HIL_CONTROLLER_STATUS => {
+                if let Ok(s) = ControllerStatus::decode(data) {
+                    self.controller_status += 1;
+                    self.overruns = s.total_overruns;
+                    self.qp_fallbacks = s.qp_fallbacks;
+                }
+            }
+            ch::HIL_BRIDGE_STATUS => {
+                if let Ok(b) = BridgeStatus::decode(data) {
+                    self.drives.clone_from(&b.drives);
+                    self.bridge = Some(b);
+                }
+            }
+            ch::HIL_OPERATOR
+                if OperatorCommand::decode(data)
+                    .is_ok_and(|o| o.command == OperatorCommand::DISARM) =>
+            {
+                self.disarm_seen = true;
+            }
+            _ => {}
+        }
+    }
 }
 
 fn status_code(s: ExitStatus) -> i32 {
@@ -368,7 +519,7 @@ struct Progress {
 }
 
 impl Progress {
-    fn show(&mut self, elapsed: f64, total: f64, r: &Recorder) {
+    fn show(&mut self, elapsed: f64, total: f64, r: &Seen) {
         let every = if self.tty { 0.2 } else { 1.0 };
         if self.last.is_some_and(|t| t.elapsed().as_secs_f64() < every) {
             return;
@@ -411,16 +562,25 @@ pub fn run(plan: &Plan) -> Outcome {
         armed_s: 0.0,
         events_logged: 0,
         exits: Vec::new(),
+        recorder: RecorderCounts::default(),
     };
     let mut procs: Vec<Running> = Vec::new();
-    let result = run_inner(plan, &mut procs, &mut outcome);
+    let mut guest = None;
+    let result = run_inner(plan, &mut procs, &mut guest, &mut outcome);
     stop_all(
         &mut procs,
         Duration::from_secs_f64(plan.stop_grace_s),
         &mut outcome.exits,
     );
+    // The guest's processes stop after the host's: the drives are disarmed by then.
+    let guest_error = guest
+        .map(|g| g.finish(plan, &mut outcome))
+        .and_then(Result::err);
     match result {
-        Ok(()) => outcome.ok = !outcome.interrupted,
+        Ok(()) => match guest_error {
+            Some(e) if !outcome.interrupted => outcome.error = Some(e),
+            _ => outcome.ok = !outcome.interrupted,
+        },
         Err(e) => outcome.error = Some(e),
     }
     if outcome.interrupted && outcome.error.is_none() {
@@ -429,106 +589,143 @@ pub fn run(plan: &Plan) -> Outcome {
     outcome
 }
 
-fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Result<(), String> {
-    let log = LogWriter::create(&plan.log).map_err(|e| e.to_string())?;
-    let rec = Arc::new(Mutex::new(Recorder {
-        log,
-        write_error: None,
-        events: 0,
-        joint_status: 0,
-        joint_commands: 0,
-        session_id: 0,
-        error_norm_m: None,
-        overruns: 0,
-        qp_fallbacks: 0,
-        drives: Vec::new(),
-        disarm_seen: false,
-    }));
+/// The vcan machine of a hil run, running `bench supervise-guest` on a thread of its own.
+struct Guest {
+    thread: std::thread::JoinHandle<crate::Result<crate::Output>>,
+}
+
+/// Written by the guest supervisor; the host supervisor's verdict on the guest's processes.
+pub const GUEST_OUTCOME_JSON: &str = "guest-outcome.json";
+/// Created by the host supervisor when the guest's processes are to stop (the guest sees the
+/// run directory through hostfs; no host signal reaches it).
+pub const GUEST_STOP_FILE: &str = "guest-stop";
+/// The floor probe's figures, written in the guest before its processes start.
+pub const FLOOR_JSON: &str = "floor.json";
+/// What the guest supervisor printed.
+pub const GUEST_LOG: &str = "guest-supervisor.log";
+
+impl Guest {
+    /// Boots the machine. The guest takes the last CPU this thread may use (see
+    /// `proc::pin_to_one_cpu`); this thread and what it spawns afterwards keep off that CPU.
+    fn start(plan: &Plan, g: &GuestPlan) -> Result<Self, String> {
+        let opts = crate::vcan::VcanOptions {
+            timeout: Duration::from_secs_f64(g.timeout_s),
+            rt_priority: Some(10),
+            lcm: crate::vcan::LcmNet::Shared { tap: g.tap.clone() },
+            ..Default::default()
+        };
+        let env = crate::vcan::VcanEnv::new(opts).map_err(|e| e.to_string())?;
+        let me = std::env::current_exe().map_err(|e| e.to_string())?;
+        let cmd = crate::Cmd::new(me)
+            .arg("supervise-guest")
+            .arg(plan.run_dir.join(super::PLAN_JSON))
+            .current_dir(&plan.run_dir);
+        let _ = std::fs::remove_file(plan.run_dir.join(GUEST_STOP_FILE));
+        let _ = std::fs::remove_file(plan.run_dir.join(GUEST_OUTCOME_JSON));
+        let guest_cpu = crate::proc::last_allowed_cpu();
+        let thread = std::thread::Builder::new()
+            .name("vcan-guest".into())
+            .spawn(move || env.run(&cmd))
+            .map_err(|e| format!("starting the guest thread: {e}"))?;
+        if let Some(cpu) = guest_cpu {
+            crate::proc::avoid_cpu(cpu);
+        }
+        Ok(Self { thread })
+    }
+
+    fn ended(&self) -> bool {
+        self.thread.is_finished()
+    }
+
+    /// Tells the guest to stop, waits for it and adds its processes' exits to `outcome`; the
+    /// error is the guest's, when its processes failed.
+    fn finish(self, plan: &Plan, outcome: &mut Outcome) -> Result<(), String> {
+        let stop = plan.run_dir.join(GUEST_STOP_FILE);
+        std::fs::write(&stop, b"stop\n").map_err(|e| format!("{}: {e}", stop.display()))?;
+        let out = self
+            .thread
+            .join()
+            .map_err(|_| "the guest thread panicked".to_string())?
+            .map_err(|e| format!("vcan guest: {e}"))?;
+        let log = plan.run_dir.join(GUEST_LOG);
+        let _ = std::fs::write(&log, [out.stdout.as_slice(), &out.stderr].concat());
+        let p = plan.run_dir.join(GUEST_OUTCOME_JSON);
+        let g: Outcome = std::fs::read_to_string(&p)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .ok_or_else(|| {
+                format!(
+                    "the vcan guest ended without {GUEST_OUTCOME_JSON} (status {:?}; see {})",
+                    out.status,
+                    log.display()
+                )
+            })?;
+        outcome.exits.extend(g.exits);
+        if outcome.failed_process.is_none() {
+            outcome.failed_process = g.failed_process;
+        }
+        match g.error {
+            Some(e) => Err(format!("in the vcan guest: {e}")),
+            None => Ok(()),
+        }
+    }
+}
+
+fn run_inner(
+    plan: &Plan,
+    procs: &mut Vec<Running>,
+    guest: &mut Option<Guest>,
+    outcome: &mut Outcome,
+) -> Result<(), String> {
+    let mut rec = Recorder::open(&plan.lcm_url, &plan.log)?;
+    // Operator commands go out on a liblcm handle that never subscribes.
     let mut lcm =
         lcm::Lcm::open(&plan.lcm_url).map_err(|e| format!("opening {}: {e}", plan.lcm_url))?;
-    let r2 = Arc::clone(&rec);
-    let sub = lcm
-        .subscribe_raw(".*", move |recv, data| {
-            let mut r = r2.lock().unwrap_or_else(PoisonError::into_inner);
-            if let Err(e) = r.log.write_event(recv.recv_utime, recv.channel, data)
-                && r.write_error.is_none()
-            {
-                r.write_error = Some(e.to_string());
-            }
-            r.events += 1;
-            match recv.channel {
-                ch::HIL_JOINT_COMMAND => r.joint_commands += 1,
-                ch::HIL_JOINT_STATUS => {
-                    r.joint_status += 1;
-                    if let Ok(s) = JointStatus::decode(data) {
-                        r.session_id = s.session_id;
-                    }
-                }
-                ch::HIL_KVS_REFERENCE => {
-                    if let Ok(k) = KvsReference::decode(data) {
-                        let e = &k.pose_error;
-                        r.error_norm_m = Some((e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt());
-                    }
-                }
-                ch::HIL_CONTROLLER_STATUS => {
-                    if let Ok(s) = ControllerStatus::decode(data) {
-                        r.overruns = s.total_overruns;
-                        r.qp_fallbacks = s.qp_fallbacks;
-                    }
-                }
-                ch::HIL_BRIDGE_STATUS => {
-                    if let Ok(b) = BridgeStatus::decode(data) {
-                        r.drives = b.drives;
-                    }
-                }
-                ch::HIL_OPERATOR
-                    if OperatorCommand::decode(data)
-                        .is_ok_and(|o| o.command == OperatorCommand::DISARM) =>
-                {
-                    r.disarm_seen = true;
-                }
-                _ => {}
-            }
-        })
-        .map_err(|e| format!("subscribing to .*: {e}"))?;
-    // Status bursts at start-up must not overflow liblcm's default 30-message queue.
-    lcm.set_queue_capacity(sub, 10_000)
-        .map_err(|e| format!("queue capacity: {e}"))?;
-
-    let lock = || rec.lock().unwrap_or_else(PoisonError::into_inner);
     let mut stop = StopCheck::new(&plan.run_dir);
-    for spec in plan.procs.iter().filter(|p| !p.after_joint_status) {
+    if let Some(g) = &plan.guest {
+        *guest = Some(Guest::start(plan, g)?);
+    }
+    let guest = guest.as_ref();
+    for spec in plan
+        .procs
+        .iter()
+        .filter(|p| !p.after_joint_status && !p.in_guest)
+    {
         procs.push(spawn(spec, &plan.run_dir)?);
     }
     let startup = Duration::from_secs_f64(plan.startup_timeout_s);
     let t_start = Instant::now();
     let startup_s = plan.startup_timeout_s;
     let deadline = t_start + startup;
+    let mut w = Waiter {
+        rec: &mut rec,
+        procs,
+        guest,
+        outcome,
+        stop: &mut stop,
+        t_start,
+    };
     let status_flows = Phase {
         done: &|r| r.joint_status > 0,
         timed_out: &|_, procs| {
-            let e = format!(
-                "no HIL_JOINT_STATUS within {startup_s:.0} s of starting {}",
-                names(procs)
-            );
-            (None, e)
+            let what = if guest.is_some() {
+                "booting the vcan guest".to_string()
+            } else {
+                format!("starting {}", names(procs))
+            };
+            (
+                None,
+                format!("no HIL_JOINT_STATUS within {startup_s:.0} s of {what}"),
+            )
         },
         deadline,
+        ends_ok: false,
     };
-    if !wait_phase(
-        &mut lcm,
-        &rec,
-        procs,
-        outcome,
-        &mut stop,
-        t_start,
-        status_flows,
-    )? {
+    if !w.phase(status_flows)? {
         return Ok(());
     }
-    let first_late = procs.len();
     for spec in plan.procs.iter().filter(|p| p.after_joint_status) {
-        procs.push(spawn(spec, &plan.run_dir)?);
+        w.procs.push(spawn(spec, &plan.run_dir)?);
     }
     let drives_wait = plan.arm_when == ArmWhen::DrivesReady;
     let ready = Phase {
@@ -542,25 +739,46 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             (Some("hil-bridge".into()), e)
         },
         deadline,
+        ends_ok: false,
     };
-    if !wait_phase(&mut lcm, &rec, procs, outcome, &mut stop, t_start, ready)? {
+    if !w.phase(ready)? {
         return Ok(());
     }
-    let mut maybe_exited = true;
-    // Arm once the controller takes input: its first HIL_JOINT_COMMAND is out, so the plant or
-    // the bridge does not sit armed without commands. A process that never commands (a
-    // recording stand-in) delays arming by `ARM_AFTER_QUIET`. A stop request here is seen
-    // right after arming (ARM, then DISARM), as before this wait looked at the commands.
-    let settle = Instant::now();
-    while procs.len() > first_late
-        && lock().joint_commands == 0
-        && settle.elapsed() < ARM_AFTER_QUIET
-    {
-        if maybe_exited {
-            check_children(procs, outcome)?;
-        }
-        maybe_exited = wait_events(&mut lcm, procs)?;
+    // Arm once the controller is ready: its loop runs (its first HIL_JOINT_COMMAND is out, so
+    // the plant or the bridge does not sit armed without commands) and, for a controller that
+    // reports its health, its first HIL_CONTROLLER_STATUS says its law is built. A process
+    // that never commands (a recording stand-in) delays arming by `ARM_AFTER_QUIET`.
+    let await_status = plan.await_controller_status;
+    let controller_ready = Phase {
+        done: &|r| r.joint_commands > 0 && (!await_status || r.controller_status > 0),
+        timed_out: &|r, _| {
+            (
+                Some("controller".into()),
+                format!(
+                    "the controller was not ready within {startup_s:.0} s ({} joint commands, \
+                     {} controller statuses; see controller.log)",
+                    r.joint_commands, r.controller_status
+                ),
+            )
+        },
+        deadline: if await_status {
+            deadline
+        } else {
+            Instant::now() + ARM_AFTER_QUIET
+        },
+        // A stand-in that never commands is armed all the same.
+        ends_ok: !await_status,
+    };
+    if !w.phase(controller_ready)? {
+        return Ok(());
     }
+    let Waiter {
+        rec,
+        procs,
+        outcome,
+        stop,
+        ..
+    } = w;
     let mut op_seq = 0;
     let mut operator = |lcm: &mut lcm::Lcm, command: i8| -> Result<(), String> {
         op_seq += 1;
@@ -586,6 +804,7 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     };
     let result = (|| {
         let mut maybe_exited = true;
+        let mut was_armed = false;
         loop {
             let elapsed = armed.elapsed().as_secs_f64();
             if elapsed >= plan.duration_s {
@@ -598,24 +817,33 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             if maybe_exited {
                 check_children(procs, outcome)?;
             }
-            if elapsed > 3.0 && lock().session_id == 0 {
-                return Err("not armed: HIL_JOINT_STATUS session_id still 0 3 s after ARM".into());
+            if guest.is_some_and(Guest::ended) {
+                return Err("the vcan guest ended before the run did".into());
             }
+            let r = &rec.seen;
             if plan.arm_when == ArmWhen::DrivesReady
-                && let Some(d) = lock().drives.iter().find(|d| drive_faulted(d))
+                && let Some(e) = bridge_failure(r.bridge.as_ref(), &r.drives)
             {
                 outcome.failed_process = Some("hil-bridge".into());
-                return Err(format!(
-                    "hil-bridge reports drive node {} (joint {}) in CiA 402 state {} with error \
-                     code {:#06x} (see hil-bridge.log)",
-                    d.node_id, d.joint, d.cia402_state, d.error_code
-                ));
+                return Err(e);
             }
-            if let Some(e) = lock().write_error.clone() {
+            was_armed |= r.session_id != 0;
+            if was_armed && r.session_id == 0 {
+                outcome.failed_process = Some("hil-bridge".into());
+                return Err(
+                    "hil-bridge ended the session without a safety stop (an arming \
+                            timeout: no command of the session reached it; see hil-bridge.log)"
+                        .into(),
+                );
+            }
+            if !was_armed && elapsed > 3.0 {
+                return Err("not armed: HIL_JOINT_STATUS session_id still 0 3 s after ARM".into());
+            }
+            if let Some(e) = r.write_error.clone() {
                 return Err(format!("writing the log: {e}"));
             }
-            maybe_exited = wait_events(&mut lcm, procs)?;
-            progress.show(elapsed, plan.duration_s, &lock());
+            maybe_exited = wait_events(rec, procs)?;
+            progress.show(elapsed, plan.duration_s, &rec.seen);
         }
     })();
     progress.done();
@@ -627,8 +855,8 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
     let wind_down = Instant::now();
     let mut seen_at: Option<Instant> = None;
     loop {
-        let _ = wait_events(&mut lcm, procs);
-        if seen_at.is_none() && lock().disarm_seen {
+        let _ = wait_events(rec, procs);
+        if seen_at.is_none() && rec.seen.disarm_seen {
             seen_at = Some(Instant::now());
         }
         let waited = wind_down.elapsed();
@@ -640,29 +868,154 @@ fn run_inner(plan: &Plan, procs: &mut Vec<Running>, outcome: &mut Outcome) -> Re
             break;
         }
     }
-    let mut r = lock();
-    outcome.events_logged = r.events;
-    r.log.flush().map_err(|e| e.to_string())?;
+    outcome.events_logged = rec.seen.events;
+    outcome.recorder = rec.counts();
+    rec.seen.log.flush().map_err(|e| e.to_string())?;
     result
 }
 
-/// Arming waits for the first HIL_JOINT_COMMAND at most this long (after the drives are
-/// ready): the fixed settle time the supervisor had before it waited for the command
-/// (bench_sim's interrupt tests expect a run whose stand-in never commands to be armed by the
-/// time its log has grown to 50 kB).
+/// Why the bridge stopped the drives, from its latest status: the latched safety stop with its
+/// bus, node and code, else a drive it reports quick-stopped or faulted.
+fn bridge_failure(b: Option<&BridgeStatus>, drives: &[DriveStatus]) -> Option<String> {
+    if let Some(b) = b.filter(|b| b.safety_stop != BridgeStatus::STOP_NONE) {
+        let bus = usize::try_from(b.safety_stop_bus)
+            .ok()
+            .and_then(|i| b.buses.get(i))
+            .map_or("-".to_string(), |s| format!("{:?}", s.name));
+        return Some(format!(
+            "hil-bridge safety stop: {} (bus {bus}, node {}, code {:#06x}; see hil-bridge.log)",
+            stop_name(b.safety_stop),
+            b.safety_stop_node,
+            b.safety_stop_code
+        ));
+    }
+    drives.iter().find(|d| drive_faulted(d)).map(|d| {
+        format!(
+            "hil-bridge reports drive node {} (joint {}) in CiA 402 state {} with error code \
+             {:#06x} (see hil-bridge.log)",
+            d.node_id, d.joint, d.cia402_state, d.error_code
+        )
+    })
+}
+
+/// `hil.bridge_status.safety_stop` by name.
+fn stop_name(code: i8) -> &'static str {
+    match code {
+        BridgeStatus::STOP_OPERATOR => "operator quick stop",
+        BridgeStatus::STOP_WATCHDOG => "command watchdog",
+        BridgeStatus::STOP_DRIVE_FAULT => "drive fault",
+        BridgeStatus::STOP_EMERGENCY => "EMCY",
+        BridgeStatus::STOP_HEARTBEAT_LOST => "heartbeat lost",
+        BridgeStatus::STOP_FEEDBACK_LOST => "feedback lost",
+        BridgeStatus::STOP_NMT_STATE => "NMT state",
+        BridgeStatus::STOP_BUS_ERROR => "error frame",
+        BridgeStatus::STOP_BUS_FAULT => "bus fault",
+        _ => "unknown cause",
+    }
+}
+
+/// The guest half of a hil run (`bench supervise-guest`, inside the vcan machine): the floor
+/// probe, then the guest's processes, until the host supervisor creates [`GUEST_STOP_FILE`]
+/// or one of them exits; then stops them in reverse order.
+pub fn run_guest(plan: &Plan) -> Outcome {
+    let mut outcome = Outcome {
+        ok: false,
+        interrupted: false,
+        error: None,
+        failed_process: None,
+        armed_s: 0.0,
+        events_logged: 0,
+        exits: Vec::new(),
+        recorder: RecorderCounts::default(),
+    };
+    let mut procs = Vec::new();
+    let mut result = run_guest_inner(plan, &mut procs, &mut outcome);
+    stop_all(
+        &mut procs,
+        Duration::from_secs_f64(plan.stop_grace_s),
+        &mut outcome.exits,
+    );
+    for (from, to) in plan.guest.iter().flat_map(|g| &g.copy_out) {
+        if let Err(e) = std::fs::copy(from, to)
+            && result.is_ok()
+        {
+            result = Err(format!(
+                "copying {} to {}: {e}",
+                from.display(),
+                to.display()
+            ));
+        }
+    }
+    match result {
+        Ok(()) => outcome.ok = true,
+        Err(e) => outcome.error = Some(e),
+    }
+    outcome
+}
+
+fn run_guest_inner(
+    plan: &Plan,
+    procs: &mut Vec<Running>,
+    outcome: &mut Outcome,
+) -> Result<(), String> {
+    let stop_file = plan.run_dir.join(GUEST_STOP_FILE);
+    if let Some(f) = plan.guest.as_ref().and_then(|g| g.floor.as_ref()) {
+        let out = Command::new(&f.program)
+            .args(["--seconds", &f.seconds.to_string(), "--iface", "vcan0"])
+            .stdin(Stdio::null())
+            .output()
+            .map_err(|e| format!("starting the floor probe {}: {e}", f.program.display()))?;
+        let p = plan.run_dir.join(FLOOR_JSON);
+        std::fs::write(&p, &out.stdout).map_err(|e| format!("{}: {e}", p.display()))?;
+        if !out.status.success() {
+            outcome.failed_process = Some("can-floor".into());
+            return Err(format!(
+                "the floor probe failed ({}): {}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim()
+            ));
+        }
+    }
+    for spec in plan.procs.iter().filter(|p| p.in_guest) {
+        procs.push(spawn(spec, &plan.run_dir)?);
+    }
+    let t0 = Instant::now();
+    let mut maybe_exited = true;
+    loop {
+        // hostfs sends no inotify: look at the stop file every STOP_LOOK.
+        if stop_file.exists() || stop_requested() {
+            return Ok(());
+        }
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
+        if t0.elapsed().as_secs_f64() > plan.duration_s + plan.startup_timeout_s + 30.0 {
+            return Err("the host supervisor never said stop".into());
+        }
+        let fds: Vec<RawFd> = procs
+            .iter()
+            .filter_map(|p| p.exit_fd.as_ref().map(AsRawFd::as_raw_fd))
+            .collect();
+        let woke = poll_fds(&fds, STOP_LOOK);
+        maybe_exited = fds.len() < procs.len() || woke.ready != 0;
+    }
+}
+
+/// Arming waits for the controller at most this long (after the drives are ready) when the
+/// plan does not wait for its status: bench_sim's stand-in that never commands must be armed
+/// by the time its log has grown to 50 kB.
 const ARM_AFTER_QUIET: Duration = Duration::from_millis(300);
 
 /// How long a wait may last without an event: the stop file is looked at this often, since
 /// nothing announces it (hostfs shows the host's writes to the guest but sends no inotify).
 const STOP_LOOK: Duration = Duration::from_millis(100);
 
-/// Sleeps until the next event: LCM traffic (then everything pending is handled, up to 1000
-/// messages, so the guest keeps up with the 1 kHz streams), a child's exit (its pidfd), a
-/// stop signal, or [`STOP_LOOK`]. Returns whether a child may have exited (a pidfd woke, or a
-/// child has none), so the callers `try_wait` only then.
-fn wait_events(lcm: &mut lcm::Lcm, procs: &[Running]) -> Result<bool, String> {
+/// Sleeps until the next event: LCM traffic (then everything pending is recorded), a child's
+/// exit (its pidfd), a stop signal, or [`STOP_LOOK`]. Returns whether a child may have exited
+/// (a pidfd woke, or a child has none), so the callers `try_wait` only then.
+fn wait_events(rec: &mut Recorder, procs: &[Running]) -> Result<bool, String> {
     let mut fds = [-1; 16];
-    fds[0] = lcm.fileno();
+    fds[0] = rec.rx.as_raw_fd();
     let mut n = 1;
     let mut blind = false;
     for p in procs {
@@ -676,15 +1029,7 @@ fn wait_events(lcm: &mut lcm::Lcm, procs: &[Running]) -> Result<bool, String> {
     }
     let woke = poll_fds(&fds[..n], STOP_LOOK);
     if woke.ready & 1 != 0 {
-        for _ in 0..1000 {
-            match lcm.handle_timeout(Duration::ZERO) {
-                Ok(true) => {}
-                Ok(false) => break,
-                // A signal interrupts liblcm's wait (EINTR); the caller sees the stop flag.
-                Err(_) if stop_requested() => break,
-                Err(e) => return Err(format!("LCM: {e}")),
-            }
-        }
+        rec.take()?;
     }
     Ok(blind || woke.ready & !1 != 0)
 }
@@ -711,41 +1056,53 @@ type PhaseFailure = (Option<String>, String);
 /// What a start-up phase waits for, and what it says when that does not come in time.
 struct Phase<'a> {
     /// The phase is over.
-    done: &'a dyn Fn(&Recorder) -> bool,
+    done: &'a dyn Fn(&Seen) -> bool,
     /// Past `deadline` and not done: the failed process (if known) and the error.
-    timed_out: &'a dyn Fn(&Recorder, &[Running]) -> PhaseFailure,
+    timed_out: &'a dyn Fn(&Seen, &[Running]) -> PhaseFailure,
     deadline: Instant,
+    /// The deadline ends the phase as if it were done.
+    ends_ok: bool,
 }
 
-/// Runs a start-up phase: until `phase.done`, sleeping on events between checks; `Ok(false)`
-/// when a stop request came first, an error when a process exits or the deadline passes.
-fn wait_phase(
-    lcm: &mut lcm::Lcm,
-    rec: &Mutex<Recorder>,
-    procs: &mut [Running],
-    outcome: &mut Outcome,
-    stop: &mut StopCheck,
+/// The start-up phases' shared state.
+struct Waiter<'a> {
+    rec: &'a mut Recorder,
+    procs: &'a mut Vec<Running>,
+    guest: Option<&'a Guest>,
+    outcome: &'a mut Outcome,
+    stop: &'a mut StopCheck,
     t_start: Instant,
-    phase: Phase,
-) -> Result<bool, String> {
-    let lock = || rec.lock().unwrap_or_else(PoisonError::into_inner);
-    let mut maybe_exited = true;
-    while !(phase.done)(&lock()) {
-        if maybe_exited {
-            check_children(procs, outcome)?;
+}
+
+impl Waiter<'_> {
+    /// Runs a start-up phase: until `phase.done`, sleeping on events between checks;
+    /// `Ok(false)` when a stop request came first, an error when a process (or the guest)
+    /// ends or the deadline passes.
+    fn phase(&mut self, phase: Phase) -> Result<bool, String> {
+        let mut maybe_exited = true;
+        while !(phase.done)(&self.rec.seen) {
+            if maybe_exited {
+                check_children(self.procs, self.outcome)?;
+            }
+            if self.guest.is_some_and(Guest::ended) {
+                return Err("the vcan guest ended during start-up".into());
+            }
+            if self.stop.stop(self.t_start.elapsed().as_secs_f64()) {
+                self.outcome.interrupted = true;
+                return Ok(false);
+            }
+            if Instant::now() > phase.deadline && phase.ends_ok {
+                return Ok(true);
+            }
+            if Instant::now() > phase.deadline {
+                let (failed, e) = (phase.timed_out)(&self.rec.seen, self.procs);
+                self.outcome.failed_process = failed;
+                return Err(e);
+            }
+            maybe_exited = wait_events(self.rec, self.procs)?;
         }
-        if stop.stop(t_start.elapsed().as_secs_f64()) {
-            outcome.interrupted = true;
-            return Ok(false);
-        }
-        if Instant::now() > phase.deadline {
-            let (failed, e) = (phase.timed_out)(&lock(), procs);
-            outcome.failed_process = failed;
-            return Err(e);
-        }
-        maybe_exited = wait_events(lcm, procs)?;
+        Ok(true)
     }
-    Ok(true)
 }
 
 fn names(procs: &[Running]) -> String {
@@ -768,9 +1125,9 @@ pub fn read_plan(path: &Path) -> Result<Plan, String> {
     serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-/// Writes the outcome next to the log.
-pub fn write_outcome(run_dir: &Path, o: &Outcome) -> Result<PathBuf, String> {
-    let p = run_dir.join(OUTCOME_JSON);
+/// Writes an outcome to `p` (`OUTCOME_JSON` or `GUEST_OUTCOME_JSON` in the run directory).
+pub fn write_outcome(p: &Path, o: &Outcome) -> Result<PathBuf, String> {
+    let p = p.to_owned();
     let text = serde_json::to_string_pretty(o).map_err(|e| e.to_string())?;
     std::fs::write(&p, text).map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(p)

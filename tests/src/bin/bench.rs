@@ -57,6 +57,9 @@ enum Cmd {
     /// Internal: the process supervisor the bench starts inside the isolated network.
     #[command(hide = true)]
     Supervise { plan: PathBuf },
+    /// Internal: the guest half of a hil run (bridge and drives), inside the vcan machine.
+    #[command(hide = true)]
+    SuperviseGuest { plan: PathBuf },
     /// Test stand-in for the controller: answers every joint status with a zero-torque
     /// command carrying its session and the next seq, so a plant or bridge stays armed.
     #[command(hide = true)]
@@ -101,7 +104,7 @@ fn standin_controller() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn supervise_main(plan: &std::path::Path) -> ExitCode {
+fn supervise_main(plan: &std::path::Path, guest: bool) -> ExitCode {
     supervise::catch_stop_signals();
     let plan = match supervise::read_plan(plan) {
         Ok(p) => p,
@@ -110,8 +113,12 @@ fn supervise_main(plan: &std::path::Path) -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let outcome = supervise::run(&plan);
-    if let Err(e) = supervise::write_outcome(&plan.run_dir, &outcome) {
+    let (outcome, file) = if guest {
+        (supervise::run_guest(&plan), supervise::GUEST_OUTCOME_JSON)
+    } else {
+        (supervise::run(&plan), supervise::OUTCOME_JSON)
+    };
+    if let Err(e) = supervise::write_outcome(&plan.run_dir.join(file), &outcome) {
         eprintln!("bench supervise: {e}");
         return ExitCode::FAILURE;
     }
@@ -125,7 +132,8 @@ fn supervise_main(plan: &std::path::Path) -> ExitCode {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match &cli.cmd {
-        Some(Cmd::Supervise { plan }) => return supervise_main(plan),
+        Some(Cmd::Supervise { plan }) => return supervise_main(plan, false),
+        Some(Cmd::SuperviseGuest { plan }) => return supervise_main(plan, true),
         Some(Cmd::StandinController { .. }) => {
             return match standin_controller() {
                 Ok(()) => ExitCode::SUCCESS,
@@ -197,7 +205,15 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
     let mut violations = Vec::new();
     if plan.log.is_file() {
         let params = sc.metric_params()?;
-        let r = report::write_report(&plan.log, &plan.run_dir, &params)?;
+        let timing = report::timing::Timing::from_run_dir(&plan.run_dir).unwrap_or_else(|e| {
+            eprintln!("bench: timing: {e}");
+            None
+        });
+        let facts = report::RunFacts {
+            recorder: Some(outcome.recorder),
+            timing,
+        };
+        let r = report::write_run_report(&plan.log, &plan.run_dir, &params, facts)?;
         violations = sc.bounds.check(&r.metrics);
         println!(
             "bench: report {}",
@@ -212,6 +228,29 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
                     .map_or("-".into(), |x| format!("{:.2}", x * 1e3))
             );
         }
+        if let Some(t) = &r.metrics.timing {
+            let (f, b) = (&t.floor, &t.bridge);
+            println!(
+                "bench: timing: missed cycles {:.3} % (floor {:.3} %), command -> feedback p50/p99 \
+                 {:.0}/{:.0} us (floor round trip {}/{} us), {}",
+                100.0 * b.miss_rate(),
+                100.0 * f.miss_rate,
+                b.cmd_to_feedback_p50_us,
+                b.cmd_to_feedback_p99_us,
+                f.rtt_p50_us,
+                f.rtt_p99_us,
+                if t.unmet().is_empty() {
+                    "goals met".to_string()
+                } else {
+                    format!("goals NOT met: {}", t.unmet().join("; "))
+                }
+            );
+        }
+        println!(
+            "bench: recorder: {} messages, {} lost at its socket",
+            outcome.recorder.messages,
+            outcome.recorder.dropped()
+        );
         for v in &violations {
             eprintln!("bench: out of bounds: {v}");
         }

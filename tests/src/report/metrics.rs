@@ -172,6 +172,33 @@ pub struct Metrics {
     pub controller: Option<ControllerMetrics>,
     pub bridge_overruns: Option<i64>,
     pub buses: Vec<BusMetrics>,
+    /// What the recorder lost at its own socket (from the bench's outcome; `None` for a log
+    /// reported on its own).
+    #[serde(default)]
+    pub recorder: Option<RecorderCounts>,
+    /// A hil run's timing against its guest's floor.
+    #[serde(default)]
+    pub timing: Option<super::timing::Timing>,
+}
+
+/// What the bench's recorder lost, counted at its socket.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RecorderCounts {
+    /// Messages written to the log.
+    pub messages: u64,
+    /// Datagrams the kernel dropped because the recorder's socket buffer was full.
+    pub overflow: u64,
+    /// Fragments of messages too large for one datagram (not reassembled, not recorded).
+    pub fragments: u64,
+    /// Datagrams on the group that were not LCM messages.
+    pub not_lcm: u64,
+}
+
+impl RecorderCounts {
+    /// Messages that were sent but are not in the log.
+    pub fn dropped(&self) -> u64 {
+        self.overflow + self.fragments
+    }
 }
 
 /// Nearest-rank percentile of unsorted samples; `None` when empty.
@@ -503,6 +530,8 @@ pub fn compute(log: &RunLog, params: &MetricParams) -> Metrics {
         channels: log.channels.clone(),
         unknown_channel_events: log.unknown_channels.values().sum(),
         dropped_messages: log.channels.values().map(|c| c.dropped).sum(),
+        recorder: None,
+        timing: None,
         undecodable_messages: log.channels.values().map(|c| c.undecodable).sum(),
         tracking: tracking(log, params),
         torque: torque(log, params),

@@ -13,6 +13,7 @@ pub mod log;
 pub mod metrics;
 pub mod plots;
 pub mod summary;
+pub mod timing;
 
 use std::path::{Path, PathBuf};
 
@@ -61,9 +62,29 @@ pub fn write_report(
     dir: &Path,
     params: &MetricParams,
 ) -> Result<Report, ReportError> {
+    write_run_report(log_path, dir, params, RunFacts::default())
+}
+
+/// What a run knows beyond its log: the recorder's own losses and, for hil runs, the timing
+/// against the guest's floor.
+#[derive(Debug, Clone, Default)]
+pub struct RunFacts {
+    pub recorder: Option<metrics::RecorderCounts>,
+    pub timing: Option<timing::Timing>,
+}
+
+/// [`write_report`] with the run's [`RunFacts`] in the metrics and the summary.
+pub fn write_run_report(
+    log_path: &Path,
+    dir: &Path,
+    params: &MetricParams,
+    facts: RunFacts,
+) -> Result<Report, ReportError> {
     let log = RunLog::open(log_path)?;
     std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let metrics = compute(&log, params);
+    let mut metrics = compute(&log, params);
+    metrics.recorder = facts.recorder;
+    metrics.timing = facts.timing;
     let mut files = plots::write_all(&log, params, dir)?;
     let markdown = summary::markdown(&metrics);
     let md = dir.join(SUMMARY_MD);

@@ -151,6 +151,11 @@ const ROWS: &[Row] = &[
         value: |m| Some(m.dropped_messages as f64),
     },
     Row {
+        label: "messages the recorder lost (socket overflow, fragments)",
+        unit: "",
+        value: |m| m.recorder.map(|r| r.dropped() as f64),
+    },
+    Row {
         label: "undecodable messages",
         unit: "",
         value: |m| Some(m.undecodable_messages as f64),
@@ -286,6 +291,9 @@ pub fn markdown(m: &Metrics) -> String {
                 b.worst_state
             );
         }
+    }
+    if let Some(t) = &m.timing {
+        s.push_str(&t.markdown());
     }
     s
 }

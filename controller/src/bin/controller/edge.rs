@@ -283,6 +283,8 @@ pub struct ControllerNode {
     estimate: EstimateMsg,
     status: ControllerStatus,
     seq: i64,
+    /// HIL_KVS_REFERENCE / HIL_TARGET_ESTIMATE pairs published (their `seq`).
+    references_sent: i64,
     status_seq: i64,
     counters: NodeCounters,
     window: Window,
@@ -425,6 +427,7 @@ impl ControllerNode {
                 ..Default::default()
             },
             seq: 0,
+            references_sent: 0,
             status_seq: 0,
             counters: NodeCounters::default(),
             window: Window::default(),
@@ -856,9 +859,12 @@ impl ControllerNode {
         };
         let r = &self.out.reference;
         let e = &self.out.estimate;
+        // The pair's own count (not the cycle's seq): a decimated stream has no seq gaps, so
+        // a recorder's gaps are messages lost.
+        self.references_sent += 1;
         let k = &mut self.reference;
         k.utime = s.utime;
-        k.seq = self.seq;
+        k.seq = self.references_sent;
         let n = self.n;
         k.q_d.copy_from_slice(&r.q_d[..n]);
         k.qd_d.copy_from_slice(&r.qd_d[..n]);
@@ -876,7 +882,7 @@ impl ControllerNode {
         let t = &mut self.estimate;
         t.utime = e.utime;
         t.measurement_utime = e.utime - (e.time_since_measurement * 1e6).round() as i64;
-        t.seq = self.seq;
+        t.seq = self.references_sent;
         t.valid = e.initialised;
         t.position = e.position.into();
         t.velocity = e.velocity.into();
