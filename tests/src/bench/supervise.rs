@@ -719,7 +719,6 @@ fn run_inner(
             )
         },
         deadline,
-        ends_ok: false,
     };
     if !w.phase(status_flows)? {
         return Ok(());
@@ -739,39 +738,15 @@ fn run_inner(
             (Some("hil-bridge".into()), e)
         },
         deadline,
-        ends_ok: false,
     };
     if !w.phase(ready)? {
         return Ok(());
     }
     // Arm once the controller is ready: its loop runs (its first HIL_JOINT_COMMAND is out, so
-    // the plant or the bridge does not sit armed without commands) and, for a controller that
-    // reports its health, its first HIL_CONTROLLER_STATUS says its law is built. A process
-    // that never commands (a recording stand-in) delays arming by `ARM_AFTER_QUIET`.
-    let await_status = plan.await_controller_status;
-    let controller_ready = Phase {
-        done: &|r| r.joint_commands > 0 && (!await_status || r.controller_status > 0),
-        timed_out: &|r, _| {
-            (
-                Some("controller".into()),
-                format!(
-                    "the controller was not ready within {startup_s:.0} s ({} joint commands, \
-                     {} controller statuses; see controller.log)",
-                    r.joint_commands, r.controller_status
-                ),
-            )
-        },
-        deadline: if await_status {
-            deadline
-        } else {
-            Instant::now() + ARM_AFTER_QUIET
-        },
-        // A stand-in that never commands is armed all the same.
-        ends_ok: !await_status,
-    };
-    if !w.phase(controller_ready)? {
-        return Ok(());
-    }
+    // the plant or the bridge does not sit armed without commands) and, when the plan says so,
+    // its first HIL_CONTROLLER_STATUS says its law is built. A process that never commands (a
+    // recording stand-in) is armed after `ARM_AFTER_QUIET`. A stop request here is seen right
+    // after arming (ARM, then DISARM).
     let Waiter {
         rec,
         procs,
@@ -779,6 +754,32 @@ fn run_inner(
         stop,
         ..
     } = w;
+    let settle = Instant::now();
+    let mut maybe_exited = true;
+    loop {
+        let r = &rec.seen;
+        let commanding = r.joint_commands > 0;
+        if commanding && (!plan.await_controller_status || r.controller_status > 0) {
+            break;
+        }
+        if !commanding && settle.elapsed() >= ARM_AFTER_QUIET {
+            break;
+        }
+        if Instant::now() > deadline {
+            outcome.failed_process = Some("controller".into());
+            return Err(format!(
+                "the controller commands but sent no HIL_CONTROLLER_STATUS within \
+                 {startup_s:.0} s (see controller.log)"
+            ));
+        }
+        if maybe_exited {
+            check_children(procs, outcome)?;
+        }
+        if guest.is_some_and(Guest::ended) {
+            return Err("the vcan guest ended during start-up".into());
+        }
+        maybe_exited = wait_events(rec, procs)?;
+    }
     let mut op_seq = 0;
     let mut operator = |lcm: &mut lcm::Lcm, command: i8| -> Result<(), String> {
         op_seq += 1;
@@ -1001,9 +1002,9 @@ fn run_guest_inner(
     }
 }
 
-/// Arming waits for the controller at most this long (after the drives are ready) when the
-/// plan does not wait for its status: bench_sim's stand-in that never commands must be armed
-/// by the time its log has grown to 50 kB.
+/// Arming waits at most this long for a first HIL_JOINT_COMMAND (after the drives are ready):
+/// bench_sim's stand-in that never commands must be armed by the time its log has grown to
+/// 50 kB.
 const ARM_AFTER_QUIET: Duration = Duration::from_millis(300);
 
 /// How long a wait may last without an event: the stop file is looked at this often, since
@@ -1060,8 +1061,6 @@ struct Phase<'a> {
     /// Past `deadline` and not done: the failed process (if known) and the error.
     timed_out: &'a dyn Fn(&Seen, &[Running]) -> PhaseFailure,
     deadline: Instant,
-    /// The deadline ends the phase as if it were done.
-    ends_ok: bool,
 }
 
 /// The start-up phases' shared state.
@@ -1090,9 +1089,6 @@ impl Waiter<'_> {
             if self.stop.stop(self.t_start.elapsed().as_secs_f64()) {
                 self.outcome.interrupted = true;
                 return Ok(false);
-            }
-            if Instant::now() > phase.deadline && phase.ends_ok {
-                return Ok(true);
             }
             if Instant::now() > phase.deadline {
                 let (failed, e) = (phase.timed_out)(&self.rec.seen, self.procs);
