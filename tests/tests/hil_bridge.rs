@@ -1,7 +1,9 @@
 //! Issue 7 over vcan at 1 kHz: the real `hil-bridge` and `virtual-drives` processes and a small
 //! LCM controller stand-in (`bridge-probe`), all inside one vcan machine (a UML guest).
 //!
-//! One guest boot serves every test here; it runs three programs in order:
+//! One guest boot serves every test here; it runs these programs in order:
+//! - `floor`: the guest's own 1 kHz floor (`can-floor`, 3 s), printed beside the `main`
+//!   program's timing;
 //! - `main`: the planar 2-DOF arm, one drive on vcan0 and one on vcan1 (joint 2 with direction
 //!   -1): commands before arming, ARM, 200 ms of constant torque, 10 s of a PD hold, then the
 //!   probe stops commanding (watchdog);
@@ -145,8 +147,18 @@ fn boot_and_run() -> Run {
     let trip = "--joints 2 --hold-s 1.0 --bias-tau 0.05 --then trip --trips-from-ms 2500";
     let dump = "--candump /dev/shm/can.log";
     let consts = "--joints 2 --const-tau 0.75,0.25 --const-ms 200";
+    // The guest's own floor first: the bare 1 kHz loop plus CAN echo (hil_tests::floor).
+    let floor = format!(
+        "echo '== floor'\n{}\ncat /dev/shm/floor.json\necho status=0\n",
+        hil_tests::floor::shell_line(
+            std::path::Path::new(env!("CARGO_BIN_EXE_can-floor")),
+            3.0,
+            "vcan0",
+            std::path::Path::new("/dev/shm/floor.json"),
+        )
+    );
     let script = format!(
-        "cd {wd}\n{}{}{}{}{}{}",
+        "cd {wd}\n{floor}{}{}{}{}{}{}",
         one(
             "main",
             &format!("--trace {trace}"),
@@ -482,6 +494,33 @@ fn feedback_arrives_as_joint_status_in_motor_radians() {
     // Holding still: the host's velocity estimate stays small.
     let h = line(b, "hold ");
     assert!(num(h, "max_abs_qd") < 50.0, "{h}");
+}
+
+/// The floor was measured in the same guest before the programs, and the `main` program's
+/// timing is printed beside it (the ratio goals of `hil_tests::floor`; asserted only by the
+/// bench's 60 s run, since a 3 s floor and a 10 s hold each meet a host stall by chance).
+#[test]
+fn the_guest_floor_is_measured_and_printed_beside_the_bridge_timing() {
+    let r = run();
+    let floor = r
+        .sections
+        .get("floor")
+        .expect("a floor section")
+        .body
+        .as_str();
+    let f = hil_tests::floor::Floor::from_stdout(floor).expect("floor JSON");
+    assert!(f.slots() >= 2970 && f.slots() <= 3030, "{f:?}");
+    assert_eq!(f.answered + f.unanswered, f.cycles, "{f:?}");
+    assert!(
+        f.rtt_p50_us <= f.rtt_p99_us && f.rtt_p99_us <= f.rtt_max_us,
+        "{f:?}"
+    );
+    let b = section("main");
+    let timing = hil_tests::report::timing::BridgeTiming::from_stats(b);
+    let t = timing.expect("the main program's bridge exit stats");
+    let t = hil_tests::report::timing::Timing::new(f, t);
+    eprintln!("{}", t.markdown());
+    assert!(t.bridge.cycles > 10_000, "{:?}", t.bridge);
 }
 
 #[cfg(feature = "rt-acceptance")]
