@@ -798,6 +798,49 @@ mod tests {
     }
 
     #[test]
+    fn a_shared_lcm_link_routes_multicast_over_vec0_and_the_host_side_over_its_tap() {
+        let env = VcanEnv {
+            opts: VcanOptions {
+                lcm: LcmNet::Shared {
+                    tap: "hiltap0".into(),
+                },
+                ..Default::default()
+            },
+            kind: Kind::Native,
+        };
+        let dir = RunDir::new("hil-vcan-test-").unwrap();
+        let m = PathBuf::from("/mods");
+        let s = env.script(&dir, &Cmd::new("/bin/true"), Path::new("/"), Some(&m), &[]);
+        let s = String::from_utf8(s).unwrap();
+        assert!(
+            s.contains("ip addr add 169.254.76.2/24 dev vec0")
+                && s.contains("ip route add 224.0.0.0/4 dev vec0"),
+            "{s}"
+        );
+        // The guest's multicast goes over the link only, not to its own lo.
+        assert!(!s.contains("224.0.0.0/4 dev lo"), "{s}");
+        assert!(s.find("dev vec0").unwrap() < s.find("'/bin/true'").unwrap());
+        let host = link_host_setup("hiltap0");
+        assert!(
+            host.contains("ip tuntap add hiltap0 mode tap")
+                && host.contains("ip addr add 169.254.76.1/24 dev hiltap0")
+                && host.contains("ip route add 224.0.0.0/4 dev hiltap0"),
+            "{host}"
+        );
+        // A tap name that would need quoting is refused, naming the field.
+        let bad = VcanEnv::new(VcanOptions {
+            lcm: LcmNet::Shared {
+                tap: "tap0; reboot".into(),
+            },
+            ..Default::default()
+        });
+        assert!(
+            matches!(bad, Err(Error::InvalidOption { field: "lcm", .. })),
+            "{bad:?}"
+        );
+    }
+
+    #[test]
     fn guest_script_sets_up_interfaces_in_order() {
         let env = VcanEnv {
             opts: VcanOptions {

@@ -1132,6 +1132,49 @@ pub fn write_outcome(p: &Path, o: &Outcome) -> Result<PathBuf, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use lcmtypes::hil::BusStatus;
+
+    #[test]
+    fn a_failed_run_names_the_bridge_latched_stop_or_the_faulted_drive() {
+        let mut b = BridgeStatus {
+            buses: vec![
+                BusStatus {
+                    name: "vcan0".into(),
+                    ..Default::default()
+                },
+                BusStatus {
+                    name: "vcan1".into(),
+                    ..Default::default()
+                },
+            ],
+            ..Default::default()
+        };
+        assert_eq!(bridge_failure(Some(&b), &[]), None);
+        b.safety_stop = BridgeStatus::STOP_EMERGENCY;
+        b.safety_stop_bus = 1;
+        b.safety_stop_node = 2;
+        b.safety_stop_code = 0x2310;
+        let e = bridge_failure(Some(&b), &[]).unwrap();
+        assert!(
+            e.contains("EMCY") && e.contains("\"vcan1\"") && e.contains("node 2"),
+            "{e}"
+        );
+        assert!(e.contains("0x2310"), "{e}");
+        b.safety_stop = BridgeStatus::STOP_WATCHDOG;
+        b.safety_stop_bus = -1;
+        b.safety_stop_node = 0;
+        let e = bridge_failure(Some(&b), &[]).unwrap();
+        assert!(e.contains("command watchdog") && e.contains("bus -"), "{e}");
+        // No latch, but a drive in Fault: named by node and joint.
+        let d = DriveStatus {
+            node_id: 5,
+            joint: 4,
+            cia402_state: DriveStatus::FAULT,
+            ..Default::default()
+        };
+        let e = bridge_failure(None, &[d]).unwrap();
+        assert!(e.contains("node 5 (joint 4)"), "{e}");
+    }
 
     /// One test, so that nothing else polls the signal self-pipe (and takes its byte) while it
     /// raises a stop signal.
