@@ -430,6 +430,10 @@ struct Stats {
     /// without boot and arming).
     statuses_armed: u64,
     fresh_armed: u64,
+    /// Cycles run and slots missed while a session was armed (the controlled run, without
+    /// start-up and boot).
+    cycles_armed: u64,
+    missed_armed: u64,
     reports: u64,
     /// Sum of each bus's measured load over the status windows.
     load_sum: Vec<f64>,
@@ -467,6 +471,14 @@ impl std::fmt::Display for Stats {
             "missed_cycles     {} ({:.3} %)",
             self.missed,
             100.0 * self.missed as f64 / (self.cycles + self.missed).max(1) as f64
+        )?;
+        writeln!(
+            f,
+            "missed_armed      {} of {} cycles ({:.3} %)",
+            self.missed_armed,
+            self.cycles_armed,
+            100.0 * self.missed_armed as f64
+                / (self.cycles_armed + self.missed_armed).max(1) as f64
         )?;
         writeln!(
             f,
@@ -873,6 +885,8 @@ fn cycle_thread(
             fresh: 0,
             statuses_armed: 0,
             fresh_armed: 0,
+            cycles_armed: 0,
+            missed_armed: 0,
             reports: 0,
             load_sum: vec![0.0; nb],
             load_max: vec![0.0; nb],
@@ -988,6 +1002,10 @@ fn cycle_thread(
         c.stats.jitter.add(timing.off_ns / 1000);
         // Lost slots are skipped, not caught up in a burst of SYNCs.
         c.stats.missed += timing.missed;
+        if bridge.session_id() != 0 {
+            c.stats.missed_armed += timing.missed;
+            c.stats.cycles_armed += 1;
+        }
         c.overruns += timing.missed;
         c.stats.sync_held = pacer.held();
         // What came in while asleep: late TPDOs of the cycle that ends now, heartbeats,

@@ -31,8 +31,9 @@ pub const CANDUMP_LOG: &str = "candump.log";
 pub const GUEST_TAP: &str = "hiltap0";
 /// Where hil-bridge writes its candump inside a UML guest (the guest's own tmpfs).
 const GUEST_CANDUMP: &str = "/dev/shm/hil-candump.log";
-/// Seconds of the guest's floor probe (`can-floor`) before its processes start.
-pub const FLOOR_SECONDS: f64 = 3.0;
+/// Seconds of the guest's floor probe (`can-floor`) before its processes start: the run's
+/// duration within these bounds (a short floor's p99 and miss rate vary from run to run).
+pub const FLOOR_SECONDS: (f64, f64) = (3.0, 10.0);
 
 /// The repository's `scenarios/` directory (where scenario names are looked up).
 pub fn scenarios_dir() -> PathBuf {
@@ -193,6 +194,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     // Every process uses its default LCM URL (lcm::DEFAULT_URL, udpm on the isolated lo).
     let mut url = lcm::DEFAULT_URL.to_string();
     let mut guest_plan = None;
+    let floor_s = duration_s.clamp(FLOOR_SECONDS.0, FLOOR_SECONDS.1);
     let mut controller = ProcSpec {
         name: "controller".into(),
         program: bin("controller")?,
@@ -297,9 +299,9 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
                 tap: GUEST_TAP.into(),
                 floor: Some(FloorRun {
                     program: bin("can-floor")?,
-                    seconds: FLOOR_SECONDS,
+                    seconds: floor_s,
                 }),
-                timeout_s: duration_s + 20.0 + FLOOR_SECONDS + 60.0,
+                timeout_s: duration_s + 20.0 + floor_s + 60.0,
                 copy_out: if guest {
                     vec![(candump, run_dir.join(CANDUMP_LOG))]
                 } else {
@@ -334,7 +336,7 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
         log: run_dir.join(RUN_LOG),
         lcm_url: url,
         duration_s,
-        startup_timeout_s: 20.0 + guest_plan.as_ref().map_or(0.0, |_| FLOOR_SECONDS),
+        startup_timeout_s: 20.0 + guest_plan.as_ref().map_or(0.0, |_| floor_s),
         stop_grace_s: 2.0,
         arm_when,
         procs,

@@ -313,6 +313,8 @@ struct Seen {
     write_error: Option<String>,
     events: u64,
     joint_status: u64,
+    /// When the latest HIL_JOINT_STATUS was recorded.
+    status_at: Option<Instant>,
     joint_commands: u64,
     controller_status: u64,
     session_id: i64,
@@ -345,6 +347,7 @@ impl Recorder {
                 write_error: None,
                 events: 0,
                 joint_status: 0,
+                status_at: None,
                 joint_commands: 0,
                 controller_status: 0,
                 session_id: 0,
@@ -391,6 +394,7 @@ impl Seen {
             ch::HIL_JOINT_COMMAND => self.joint_commands += 1,
             ch::HIL_JOINT_STATUS => {
                 self.joint_status += 1;
+                self.status_at = Some(Instant::now());
                 if let Ok(s) = JointStatus::decode(data) {
                     self.session_id = s.session_id;
                 }
@@ -828,6 +832,27 @@ fn run_inner(
                 outcome.failed_process = Some("hil-bridge".into());
                 return Err(e);
             }
+            if let Some(t) = r.status_at
+                && t.elapsed() > STATUS_SILENCE
+            {
+                outcome.failed_process = Some(
+                    if guest.is_some() {
+                        "vcan guest"
+                    } else {
+                        "plant"
+                    }
+                    .into(),
+                );
+                return Err(format!(
+                    "no HIL_JOINT_STATUS for {:.1} s at {elapsed:.1} s after ARM{}",
+                    t.elapsed().as_secs_f64(),
+                    if guest.is_some() {
+                        " (the vcan guest stopped answering; see hil-bridge.log)"
+                    } else {
+                        ""
+                    }
+                ));
+            }
             was_armed |= r.session_id != 0;
             if was_armed && r.session_id == 0 {
                 outcome.failed_process = Some("hil-bridge".into());
@@ -1006,6 +1031,10 @@ fn run_guest_inner(
 /// bench_sim's stand-in that never commands must be armed by the time its log has grown to
 /// 50 kB.
 const ARM_AFTER_QUIET: Duration = Duration::from_millis(300);
+
+/// An armed run whose joint status stops this long has failed (the plant, or the whole
+/// guest, stopped): well above any stall a run survives.
+const STATUS_SILENCE: Duration = Duration::from_secs(1);
 
 /// How long a wait may last without an event: the stop file is looked at this often, since
 /// nothing announces it (hostfs shows the host's writes to the guest but sends no inotify).

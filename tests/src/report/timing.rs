@@ -11,9 +11,11 @@ use crate::floor::{self, Floor, Goal, HilTiming};
 /// The bridge's timing figures, from the stats it prints at exit.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct BridgeTiming {
-    /// Cycles run (SYNCs sent).
+    /// Cycles run while a session was armed: the controlled run, as the floor is a steady
+    /// loop (the bridge's start-up and the drives' boot are not in it). All cycles where the
+    /// bridge does not print `missed_armed`.
     pub cycles: u64,
-    /// Slots lost to late wake-ups (skipped, not caught up).
+    /// Slots lost to late wake-ups (skipped, not caught up) in those cycles.
     pub missed: u64,
     /// Command read by the bridge -> the first fresh joint status its SYNC answered, µs.
     pub cmd_to_feedback_p50_us: f64,
@@ -38,9 +40,19 @@ impl BridgeTiming {
     /// order).
     pub fn from_stats(log: &str) -> Option<Self> {
         let log = &log[log.find("hil-bridge stats")?..];
+        let (cycles, missed) = match (
+            stat_after(log, "missed_armed", "of"),
+            stat_after(log, "missed_armed", ""),
+        ) {
+            (Some(c), Some(m)) => (c, m),
+            _ => (
+                stat_after(log, "cycles", "")?,
+                stat_after(log, "missed_cycles", "")?,
+            ),
+        };
         Some(Self {
-            cycles: stat_after(log, "cycles", "")? as u64,
-            missed: stat_after(log, "missed_cycles", "")? as u64,
+            cycles: cycles as u64,
+            missed: missed as u64,
             cmd_to_feedback_p50_us: stat_after(log, "command_to_feedback_us", "p50")?,
             cmd_to_feedback_p99_us: stat_after(log, "command_to_feedback_us", "p99")?,
             sync_to_feedback_p50_us: stat_after(log, "sync_to_feedback_us", "p50")?,
@@ -117,15 +129,17 @@ impl Timing {
              The floor: `can-floor` in the same guest just before the bridge and the drives \
              started, a bare SCHED_FIFO 1 kHz loop that sends a CAN frame each cycle to a \
              second process that echoes it ({} cycles).\n\n\
-             | figure | floor | hil | \n|---|---:|---:|\n\
-             | missed cycles | {} ({:.3} %) | {} ({:.3} %) |\n\
+             | figure | floor | hil (armed session) |\n|---|---:|---:|\n\
+             | missed cycles | {} of {} ({:.3} %) | {} of {} ({:.3} %) |\n\
              | round trip p50 [µs] (floor: echo; hil: command -> feedback) | {} | {:.0} |\n\
              | round trip p99 [µs] | {} | {:.0} |\n\
              | SYNC -> feedback p50 / p99 [µs] | - | {:.0} / {:.0} |\n\n{}",
             f.slots(),
             f.missed,
+            f.slots(),
             100.0 * f.miss_rate,
             b.missed,
+            b.cycles + b.missed,
             100.0 * b.miss_rate(),
             f.rtt_p50_us,
             b.cmd_to_feedback_p50_us,
@@ -143,14 +157,16 @@ mod tests {
     use super::*;
 
     const STATS: &str = "noise before\nhil-bridge stats\ncycles            5156\n\
-        missed_cycles     9 (0.174 %)\nsync_jitter_us    p50 32 p99 595 max 7662\n\
+        missed_cycles     9 (0.174 %)\nmissed_armed      2 of 4900 cycles (0.041 %)\n\
+        sync_jitter_us    p50 32 p99 595 max 7662\n\
         sync_to_feedback_us p50 285 p99 454 max 1071 (n 5145)\n\
         command_to_feedback_us p50 286 p99 455 max 1071 (n 4827; SYNCs on command 4566)\n";
 
     #[test]
     fn bridge_stats_are_read_after_their_heading() {
         let b = BridgeTiming::from_stats(STATS).unwrap();
-        assert_eq!((b.cycles, b.missed), (5156, 9));
+        // The armed session's cycles, not the start-up's.
+        assert_eq!((b.cycles, b.missed), (4900, 2));
         assert_eq!(
             (b.sync_to_feedback_p50_us, b.sync_to_feedback_p99_us),
             (285.0, 454.0)
@@ -159,7 +175,10 @@ mod tests {
             (b.cmd_to_feedback_p50_us, b.cmd_to_feedback_p99_us),
             (286.0, 455.0)
         );
-        assert!((b.miss_rate() - 9.0 / 5165.0).abs() < 1e-12);
+        assert!((b.miss_rate() - 2.0 / 4902.0).abs() < 1e-12);
+        // A bridge without the armed count: all its cycles.
+        let old = BridgeTiming::from_stats(&STATS.replace("missed_armed", "x")).unwrap();
+        assert_eq!((old.cycles, old.missed), (5156, 9));
         // A bridge that died prints no stats.
         assert_eq!(BridgeTiming::from_stats("cycles 5\n"), None);
         assert_eq!(
