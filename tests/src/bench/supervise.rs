@@ -472,8 +472,15 @@ fn spawn(spec: &ProcSpec, run_dir: &Path) -> Result<Running, String> {
     })
 }
 
-/// Stops processes in reverse start order: SIGINT to the group, SIGKILL after `grace`.
-fn stop_all(procs: &mut Vec<Running>, grace: Duration, exits: &mut Vec<(String, i32)>) {
+/// Stops processes in reverse start order: SIGINT to the group, SIGKILL after `grace`. A
+/// process still running at the end of its grace leaves `<name>.stuck.txt` in `run_dir`:
+/// where each of its threads was (see [`thread_report`]).
+fn stop_all(
+    procs: &mut Vec<Running>,
+    grace: Duration,
+    run_dir: &Path,
+    exits: &mut Vec<(String, i32)>,
+) {
     while let Some(mut p) = procs.pop() {
         let code = match p.child.try_wait() {
             Ok(Some(s)) => status_code(s),
@@ -483,6 +490,8 @@ fn stop_all(procs: &mut Vec<Running>, grace: Duration, exits: &mut Vec<(String, 
                 match wait_exit(&mut p.child, p.exit_fd.as_ref(), grace, false) {
                     Ok(Some(s)) => status_code(s),
                     _ => {
+                        let stuck = run_dir.join(format!("{}.stuck.txt", p.spec.name));
+                        let _ = std::fs::write(&stuck, thread_report(p.child.id()));
                         signal_group(&p.child, libc::SIGKILL);
                         p.child.wait().map(status_code).unwrap_or(-1)
                     }
@@ -493,6 +502,41 @@ fn stop_all(procs: &mut Vec<Running>, grace: Duration, exits: &mut Vec<(String, 
         signal_group(&p.child, libc::SIGKILL);
         exits.push((p.spec.name.clone(), code));
     }
+}
+
+/// Each thread of process `pid`: name, state, scheduling policy and priority, CPU, CPU time
+/// (user, system, in clock ticks), the kernel function it waits in, and its kernel stack
+/// where readable (root).
+fn thread_report(pid: u32) -> String {
+    let mut s = String::new();
+    let tasks = std::fs::read_dir(format!("/proc/{pid}/task"))
+        .into_iter()
+        .flatten();
+    for t in tasks.flatten() {
+        let dir = t.path();
+        let read = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap_or_default();
+        let stat = read("stat");
+        // After the parenthesised name: state(0) ... utime(11) stime(12) ... processor(36)
+        // rt_priority(37) policy(38).
+        let (head, rest) = stat.rsplit_once(')').unwrap_or(("", ""));
+        let name = head.split_once('(').map_or(head, |(_, n)| n);
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let at = |i: usize| f.get(i).copied().unwrap_or("?");
+        s.push_str(&format!(
+            "thread {} ({}): state {} policy {} prio {} cpu {} utime {} stime {} wchan {}\n{}\n",
+            t.file_name().to_string_lossy(),
+            name,
+            at(0),
+            at(38),
+            at(37),
+            at(36),
+            at(11),
+            at(12),
+            read("wchan"),
+            read("stack")
+        ));
+    }
+    s
 }
 
 fn drives_ready(drives: &[DriveStatus]) -> bool {
@@ -574,6 +618,7 @@ pub fn run(plan: &Plan) -> Outcome {
     stop_all(
         &mut procs,
         Duration::from_secs_f64(plan.stop_grace_s),
+        &plan.run_dir,
         &mut outcome.exits,
     );
     // The guest's processes stop after the host's: the drives are disarmed by then.
@@ -959,6 +1004,7 @@ pub fn run_guest(plan: &Plan) -> Outcome {
     stop_all(
         &mut procs,
         Duration::from_secs_f64(plan.stop_grace_s),
+        &plan.run_dir,
         &mut outcome.exits,
     );
     for (from, to) in plan.guest.iter().flat_map(|g| &g.copy_out) {
@@ -1162,6 +1208,41 @@ pub fn write_outcome(p: &Path, o: &Outcome) -> Result<PathBuf, String> {
 mod tests {
     use super::*;
     use lcmtypes::hil::BusStatus;
+
+    #[test]
+    fn a_process_deaf_to_sigint_is_killed_after_its_grace_and_leaves_where_it_was() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = ProcSpec {
+            name: "deaf".into(),
+            program: "/bin/sh".into(),
+            args: vec!["-c".into(), "trap '' INT; echo up; exec sleep 30".into()],
+            after_joint_status: false,
+            in_guest: false,
+        };
+        let mut procs = vec![spawn(&spec, dir.path()).unwrap()];
+        // Until the trap is set (the shell printed "up").
+        let log = dir.path().join("deaf.log");
+        while !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("up")) {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let mut exits = Vec::new();
+        let t0 = Instant::now();
+        stop_all(
+            &mut procs,
+            Duration::from_millis(200),
+            dir.path(),
+            &mut exits,
+        );
+        assert!(t0.elapsed() >= Duration::from_millis(200));
+        // SIGKILL: 128 + 9.
+        assert_eq!(exits, [("deaf".to_string(), 137)]);
+        let stuck = std::fs::read_to_string(dir.path().join("deaf.stuck.txt")).unwrap();
+        assert!(
+            stuck.starts_with("thread ") && stuck.contains("(sleep): state S"),
+            "{stuck}"
+        );
+        assert!(stuck.contains("wchan "), "{stuck}");
+    }
 
     #[test]
     fn a_failed_run_names_the_bridge_latched_stop_or_the_faulted_drive() {
