@@ -207,13 +207,7 @@ fn stale_command_stream_gives_zero_torque_then_quick_stop() {
         sim.sent
             .iter()
             .filter(|(at, b, f)| *at == t && *b == 0 && f.id() == 0x201)
-            .map(|(_, _, f)| {
-                let d = f.data();
-                (
-                    u16::from_le_bytes([d[0], d[1]]),
-                    i16::from_le_bytes([d[2], d[3]]),
-                )
-            })
+            .map(|(_, _, f)| rpdo1(f))
             .collect()
     };
     // Ages 1..3 ms: still the last torque. The first cycle older than 3 ms: zero torque.
@@ -822,18 +816,21 @@ fn rpdos_since(sim: &Sim, t: Instant) -> Vec<(u16, i16)> {
         .collect()
 }
 
+/// (controlword, target torque) of an RPDO1.
+fn rpdo1(f: &Frame) -> (u16, i16) {
+    let d = f.data();
+    (
+        u16::from_le_bytes([d[0], d[1]]),
+        i16::from_le_bytes([d[2], d[3]]),
+    )
+}
+
 /// (controlword, target torque) of the RPDO1 to bus 0 node 1 at `at`.
 fn rpdo_at(sim: &Sim, at: Instant) -> Option<(u16, i16)> {
     sim.sent
         .iter()
         .find(|(t, b, f)| *t == at && *b == 0 && f.id() == 0x201)
-        .map(|(_, _, f)| {
-            let d = f.data();
-            (
-                u16::from_le_bytes([d[0], d[1]]),
-                i16::from_le_bytes([d[2], d[3]]),
-            )
-        })
+        .map(|(_, _, f)| rpdo1(f))
 }
 
 fn entered_operation_enabled(sim: &Sim) -> bool {

@@ -32,8 +32,9 @@ pub const GUEST_TAP: &str = "hiltap0";
 /// Where hil-bridge writes its candump inside a UML guest (the guest's own tmpfs).
 const GUEST_CANDUMP: &str = "/dev/shm/hil-candump.log";
 /// Seconds of the guest's floor probe (`can-floor`) before its processes start: the run's
-/// duration within these bounds (a short floor's p99 and miss rate vary from run to run).
-pub const FLOOR_SECONDS: (f64, f64) = (3.0, 10.0);
+/// duration within these bounds, so the floor meets the guest's rare stalls about as often
+/// as the run does (a 3 s floor's p99 varied 141-267 µs between runs).
+pub const FLOOR_SECONDS: (f64, f64) = (3.0, 60.0);
 
 /// The repository's `scenarios/` directory (where scenario names are looked up).
 pub fn scenarios_dir() -> PathBuf {

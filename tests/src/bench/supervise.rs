@@ -103,7 +103,7 @@ pub struct Plan {
 }
 
 /// How the run ended, written to `<run_dir>/outcome.json` for the outer bench.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
     pub ok: bool,
     pub interrupted: bool,
@@ -118,6 +118,10 @@ pub struct Outcome {
     /// What the recorder lost at its socket.
     #[serde(default)]
     pub recorder: RecorderCounts,
+    /// CPU time the hypervisor stole from the guest's host CPU during its run (boot and
+    /// floor included) [s]; `None` without a guest or a steal count.
+    #[serde(default)]
+    pub guest_steal_s: Option<f64>,
 }
 
 pub const OUTCOME_JSON: &str = "outcome.json";
@@ -602,16 +606,7 @@ impl Progress {
 
 /// Runs `plan`; never panics on a failing process, returns how it went.
 pub fn run(plan: &Plan) -> Outcome {
-    let mut outcome = Outcome {
-        ok: false,
-        interrupted: false,
-        error: None,
-        failed_process: None,
-        armed_s: 0.0,
-        events_logged: 0,
-        exits: Vec::new(),
-        recorder: RecorderCounts::default(),
-    };
+    let mut outcome = Outcome::default();
     let mut procs: Vec<Running> = Vec::new();
     let mut guest = None;
     let result = run_inner(plan, &mut procs, &mut guest, &mut outcome);
@@ -640,7 +635,7 @@ pub fn run(plan: &Plan) -> Outcome {
 
 /// The vcan machine of a hil run, running `bench supervise-guest` on a thread of its own.
 struct Guest {
-    thread: std::thread::JoinHandle<crate::Result<crate::Output>>,
+    thread: std::thread::JoinHandle<crate::Result<(crate::Output, crate::vcan::RunTimes)>>,
 }
 
 /// Written by the guest supervisor; the host supervisor's verdict on the guest's processes.
@@ -674,7 +669,7 @@ impl Guest {
         let guest_cpu = crate::proc::last_allowed_cpu();
         let thread = std::thread::Builder::new()
             .name("vcan-guest".into())
-            .spawn(move || env.run(&cmd))
+            .spawn(move || env.run_timed(&cmd))
             .map_err(|e| format!("starting the guest thread: {e}"))?;
         if let Some(cpu) = guest_cpu {
             crate::proc::avoid_cpu(cpu);
@@ -691,11 +686,12 @@ impl Guest {
     fn finish(self, plan: &Plan, outcome: &mut Outcome) -> Result<(), String> {
         let stop = plan.run_dir.join(GUEST_STOP_FILE);
         std::fs::write(&stop, b"stop\n").map_err(|e| format!("{}: {e}", stop.display()))?;
-        let out = self
+        let (out, times) = self
             .thread
             .join()
             .map_err(|_| "the guest thread panicked".to_string())?
             .map_err(|e| format!("vcan guest: {e}"))?;
+        outcome.guest_steal_s = times.steal.map(|d| d.as_secs_f64());
         let log = plan.run_dir.join(GUEST_LOG);
         let _ = std::fs::write(&log, [out.stdout.as_slice(), &out.stderr].concat());
         let p = plan.run_dir.join(GUEST_OUTCOME_JSON);
@@ -989,16 +985,7 @@ fn stop_name(code: i8) -> &'static str {
 /// probe, then the guest's processes, until the host supervisor creates [`GUEST_STOP_FILE`]
 /// or one of them exits; then stops them in reverse order.
 pub fn run_guest(plan: &Plan) -> Outcome {
-    let mut outcome = Outcome {
-        ok: false,
-        interrupted: false,
-        error: None,
-        failed_process: None,
-        armed_s: 0.0,
-        events_logged: 0,
-        exits: Vec::new(),
-        recorder: RecorderCounts::default(),
-    };
+    let mut outcome = Outcome::default();
     let mut procs = Vec::new();
     let mut result = run_guest_inner(plan, &mut procs, &mut outcome);
     stop_all(

@@ -8,10 +8,11 @@
 //!
 //! The run directory (default `runs/<UTC time>-<scenario>/`) ends up with `run.lcm` (all LCM
 //! traffic, lcm-logger format), one `<process>.log` per process, `candump.log` (written by
-//! hil-bridge) and `progress.log` for hil runs, `plan.json`, `outcome.json`, the plots and
+//! hil-bridge), `floor.json` (the guest's floor), `guest-outcome.json` and
+//! `guest-supervisor.log` for hil runs, `plan.json`, `outcome.json`, the plots and
 //! `summary.md` / `summary.json`. Exit status: 0 on success within the scenario's bounds, 1
 //! when a process failed (named), 2 when the run finished outside its bounds, 130 when
-//! interrupted (Ctrl-C; in hil runs passed to the guest as the run directory's `stop` file).
+//! interrupted (Ctrl-C, or a `stop` file in the run directory).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -205,10 +206,15 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
     let mut violations = Vec::new();
     if plan.log.is_file() {
         let params = sc.metric_params()?;
-        let timing = report::timing::Timing::from_run_dir(&plan.run_dir).unwrap_or_else(|e| {
-            eprintln!("bench: timing: {e}");
-            None
-        });
+        let timing = report::timing::Timing::from_run_dir(&plan.run_dir)
+            .unwrap_or_else(|e| {
+                eprintln!("bench: timing: {e}");
+                None
+            })
+            .map(|t| report::timing::Timing {
+                guest_steal_s: outcome.guest_steal_s,
+                ..t
+            });
         let facts = report::RunFacts {
             recorder: Some(outcome.recorder),
             timing,
@@ -232,13 +238,15 @@ fn run(cli: &Cli) -> anyhow::Result<ExitCode> {
             let (f, b) = (&t.floor, &t.bridge);
             println!(
                 "bench: timing: missed cycles {:.3} % (floor {:.3} %), command -> feedback p50/p99 \
-                 {:.0}/{:.0} us (floor round trip {}/{} us), {}",
+                 {:.0}/{:.0} us (floor round trip {}/{} us), steal {}, {}",
                 100.0 * b.miss_rate(),
                 100.0 * f.miss_rate,
                 b.cmd_to_feedback_p50_us,
                 b.cmd_to_feedback_p99_us,
                 f.rtt_p50_us,
                 f.rtt_p99_us,
+                t.guest_steal_s
+                    .map_or("-".into(), |s| format!("{:.0} ms", s * 1e3)),
                 if t.unmet().is_empty() {
                     "goals met".to_string()
                 } else {

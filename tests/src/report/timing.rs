@@ -72,6 +72,10 @@ pub struct Timing {
     pub floor: Floor,
     pub bridge: BridgeTiming,
     pub goals: Vec<Goal>,
+    /// CPU time the hypervisor stole from the guest's host CPU during the guest's run [s]:
+    /// a 1 kHz loop cannot be on time while its CPU is stolen.
+    #[serde(default)]
+    pub guest_steal_s: Option<f64>,
 }
 
 /// The floor's figures of a run directory.
@@ -94,6 +98,7 @@ impl Timing {
             floor,
             bridge,
             goals,
+            guest_steal_s: None,
         }
     }
 
@@ -133,7 +138,8 @@ impl Timing {
              | missed cycles | {} of {} ({:.3} %) | {} of {} ({:.3} %) |\n\
              | round trip p50 [µs] (floor: echo; hil: command -> feedback) | {} | {:.0} |\n\
              | round trip p99 [µs] | {} | {:.0} |\n\
-             | SYNC -> feedback p50 / p99 [µs] | - | {:.0} / {:.0} |\n\n{}",
+             | SYNC -> feedback p50 / p99 [µs] | - | {:.0} / {:.0} |\n\n\
+             Hypervisor steal on the guest's host CPU over the guest's run: {}.\n\n{}",
             f.slots(),
             f.missed,
             f.slots(),
@@ -147,6 +153,8 @@ impl Timing {
             b.cmd_to_feedback_p99_us,
             b.sync_to_feedback_p50_us,
             b.sync_to_feedback_p99_us,
+            self.guest_steal_s
+                .map_or("not measured".into(), |s| format!("{:.0} ms", s * 1e3)),
             floor::markdown(&self.goals)
         )
     }
