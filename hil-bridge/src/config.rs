@@ -92,7 +92,9 @@ pub struct JointConfig {
     #[serde(default = "plus_one")]
     pub direction: i8,
     /// Largest |motor torque| sent, Nm; larger commands are clamped and counted. Also written
-    /// to the drive's 0x6072 (in per mille of rated torque).
+    /// to the drive's 0x6072 (in per mille of rated torque, rounded): it must round to
+    /// 1..=32767 per mille (0 would leave the joint without torque; 0x6071 is an i16). More
+    /// than 1000 per mille (a drive's peak torque above its rated one) is allowed.
     pub max_torque_nm: f64,
 }
 
@@ -108,20 +110,22 @@ fn plus_one() -> i8 {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Timeouts {
-    /// A command older than this gives zero torque, µs.
+    /// A command older than this gives zero torque, µs: `cycle_us..=`[`MAX_WATCHDOG_US`].
     pub watchdog_us: u64,
-    /// A command older than this quick-stops every drive, µs (>= `watchdog_us`).
+    /// A command older than this quick-stops every drive, µs:
+    /// `watchdog_us..=`[`MAX_WATCHDOG_QUICK_STOP_US`].
     pub watchdog_quick_stop_us: u64,
     /// A session whose first command has not come this long after ARM ends: drives disabled,
     /// nothing latched (a refused arm, not a safety stop), ms.
     pub arming_timeout_ms: u32,
-    /// Heartbeat producer time written to each drive's 0x1017, ms.
+    /// Heartbeat producer time written to each drive's 0x1017, ms: [`HEARTBEAT_PRODUCER_MS`].
     pub heartbeat_producer_ms: u16,
-    /// A drive whose heartbeat is older than this is lost, ms.
+    /// A drive whose heartbeat is older than this is lost, ms: at least
+    /// [`HEARTBEAT_TIMEOUT_PERIODS`] producer times, at most [`MAX_HEARTBEAT_TIMEOUT_MS`].
     pub heartbeat_timeout_ms: u32,
-    /// Boot-up messages must arrive within this long of the NMT reset, ms.
+    /// Boot-up messages must arrive within this long of the NMT reset, ms: [`BOOT_TIMEOUT_MS`].
     pub boot_timeout_ms: u32,
-    /// Each SDO answer must arrive within this long, ms.
+    /// Each SDO answer must arrive within this long, ms: [`SDO_TIMEOUT_MS`].
     pub sdo_timeout_ms: u32,
     /// A drive is lost when this many cycles in a row end without its fresh TPDO (PDO
     /// watchdog; counted once the drive is started and has answered a SYNC). 10 at 1 kHz: a
@@ -148,10 +152,10 @@ impl Default for Timeouts {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
-    /// SYNC period, µs.
+    /// SYNC period, µs: [`CYCLE_US`].
     #[serde(default = "default_cycle")]
     pub cycle_us: u32,
-    /// Bridge status period, ms.
+    /// Bridge status period, ms: [`STATUS_PERIOD_MS`].
     #[serde(default = "default_status")]
     pub status_period_ms: u32,
     /// Largest accepted worst-case bus load, a fraction (0.8 = 80 %).
@@ -180,6 +184,55 @@ pub const ARMING_TIMEOUT_MS: std::ops::RangeInclusive<u32> = 10..=10_000;
 /// Largest `timeouts.feedback_loss_cycles`: 10 s at 1 kHz, far beyond the heartbeat timeout.
 pub const MAX_FEEDBACK_LOSS_CYCLES: u32 = 10_000;
 
+/// Accepted `cycle_us`: 10 kHz down to 100 Hz (the shipped 1 kHz is 1000). Whether a layout
+/// fits one period is the bus-load check's; slower than 100 Hz is no torque loop any more, and
+/// the watchdog (at least one cycle) would hold a torque for longer than 10 ms.
+pub const CYCLE_US: std::ops::RangeInclusive<u32> = 100..=10_000;
+
+/// Accepted `status_period_ms`: 100 Hz down to 1 Hz. Each status is a publish in the cycle
+/// thread (faster only spends its syscall budget); an operator or bench watching
+/// `HIL_BRIDGE_STATUS` must see the latch and the heartbeat ages at least once a second.
+pub const STATUS_PERIOD_MS: std::ops::RangeInclusive<u32> = 10..=1_000;
+
+/// Largest `timeouts.watchdog_us`: 100 ms, 100 cycles at 1 kHz. The last torque stays on the
+/// drives this long after the controller went silent; the UML guest's 20 ms (bench) is the
+/// loosest in use, the shipped value is 3 ms.
+pub const MAX_WATCHDOG_US: u64 = 100_000;
+
+/// Largest `timeouts.watchdog_quick_stop_us`: 1 s. Between the watchdog and the quick stop the
+/// drives give zero torque but stay enabled (a gravity-loaded axis is held only by its
+/// controller); the bench's guest uses 100 ms, the shipped value is 5 ms.
+pub const MAX_WATCHDOG_QUICK_STOP_US: u64 = 1_000_000;
+
+/// Accepted `timeouts.heartbeat_producer_ms` (each drive's 0x1017). The heartbeat supervises
+/// the node, not the cycle (a silent drive is caught by `feedback_loss_cycles` within cycles),
+/// so faster than 100 Hz only adds bus load; slower than 1 Hz lets a dead node go unnoticed
+/// for seconds.
+pub const HEARTBEAT_PRODUCER_MS: std::ops::RangeInclusive<u16> = 10..=1_000;
+
+/// `timeouts.heartbeat_timeout_ms` must be at least this many producer times (CiA 301
+/// practice: the consumer time is a multiple of the producer time, so one heartbeat late by
+/// up to a period, by the drive's jitter or behind queued PDOs, is no lost drive; 1 ms over
+/// the period trips on the first late frame).
+pub const HEARTBEAT_TIMEOUT_PERIODS: u32 = 2;
+
+/// Largest `timeouts.heartbeat_timeout_ms`: 3 s, three of the slowest accepted producer
+/// periods.
+pub const MAX_HEARTBEAT_TIMEOUT_MS: u32 = 3_000;
+
+/// Accepted `timeouts.boot_timeout_ms`: up to 60 s after the NMT reset (real drives take
+/// seconds; this runs at start-up only, before any torque, and the bound catches typos).
+pub const BOOT_TIMEOUT_MS: std::ops::RangeInclusive<u32> = 1..=60_000;
+
+/// Accepted `timeouts.sdo_timeout_ms`: up to 5 s for one SDO answer (the usual stacks use
+/// 0.1-1 s; a drive that has not answered in 5 s is not going to).
+pub const SDO_TIMEOUT_MS: std::ops::RangeInclusive<u32> = 1..=5_000;
+
+/// `must be A..=B UNIT`, for a refused range.
+fn range_why<T: std::fmt::Display>(r: &std::ops::RangeInclusive<T>, unit: &str) -> String {
+    format!("must be {}..={}{unit}", r.start(), r.end())
+}
+
 fn default_cycle() -> u32 {
     1000
 }
@@ -191,6 +244,12 @@ fn default_ceiling() -> f64 {
 }
 fn default_fc() -> f64 {
     200.0
+}
+
+/// `max_torque_nm` in per mille of `rated_torque_nm`, rounded as written to 0x6072 (not yet
+/// range-checked: [`Config::validate`] refuses anything outside 1..=32767).
+pub fn max_torque_permille(max_torque_nm: f64, rated_torque_nm: f64) -> f64 {
+    (max_torque_nm / rated_torque_nm * 1000.0).round()
 }
 
 impl Config {
@@ -208,11 +267,14 @@ impl Config {
 
     /// Checks every field; the bus load is checked by [`crate::Bridge::new`].
     pub fn validate(&self) -> Result<(), ConfigError> {
-        if self.cycle_us < 100 {
-            return Err(field("cycle_us", "must be at least 100 µs"));
+        if !CYCLE_US.contains(&self.cycle_us) {
+            return Err(field("cycle_us", range_why(&CYCLE_US, " µs")));
         }
-        if self.status_period_ms == 0 {
-            return Err(field("status_period_ms", "must be positive"));
+        if !STATUS_PERIOD_MS.contains(&self.status_period_ms) {
+            return Err(field(
+                "status_period_ms",
+                range_why(&STATUS_PERIOD_MS, " ms"),
+            ));
         }
         if !(self.busload_ceiling > 0.0 && self.busload_ceiling <= 1.0) {
             return Err(field("busload_ceiling", "must be in (0, 1]"));
@@ -221,16 +283,16 @@ impl Config {
             return Err(field("velocity_filter_hz", "must be finite and >= 0"));
         }
         let t = &self.timeouts;
-        if t.watchdog_us < self.cycle_us as u64 {
+        if !(self.cycle_us as u64..=MAX_WATCHDOG_US).contains(&t.watchdog_us) {
             return Err(field(
                 "timeouts.watchdog_us",
-                "must be at least one cycle (cycle_us)",
+                format!("must be cycle_us..={MAX_WATCHDOG_US} µs (one cycle to 100 ms)"),
             ));
         }
-        if t.watchdog_quick_stop_us < t.watchdog_us {
+        if !(t.watchdog_us..=MAX_WATCHDOG_QUICK_STOP_US).contains(&t.watchdog_quick_stop_us) {
             return Err(field(
                 "timeouts.watchdog_quick_stop_us",
-                "must be >= timeouts.watchdog_us",
+                format!("must be timeouts.watchdog_us..={MAX_WATCHDOG_QUICK_STOP_US} µs"),
             ));
         }
         if !ARMING_TIMEOUT_MS.contains(&t.arming_timeout_ms) {
@@ -243,20 +305,33 @@ impl Config {
                 ),
             ));
         }
-        if t.heartbeat_producer_ms == 0 {
-            return Err(field("timeouts.heartbeat_producer_ms", "must be positive"));
-        }
-        if t.heartbeat_timeout_ms <= t.heartbeat_producer_ms as u32 {
+        if !HEARTBEAT_PRODUCER_MS.contains(&t.heartbeat_producer_ms) {
             return Err(field(
-                "timeouts.heartbeat_timeout_ms",
-                "must exceed timeouts.heartbeat_producer_ms",
+                "timeouts.heartbeat_producer_ms",
+                range_why(&HEARTBEAT_PRODUCER_MS, " ms"),
             ));
         }
-        if t.boot_timeout_ms == 0 {
-            return Err(field("timeouts.boot_timeout_ms", "must be positive"));
+        let hb_min = HEARTBEAT_TIMEOUT_PERIODS * t.heartbeat_producer_ms as u32;
+        if !(hb_min..=MAX_HEARTBEAT_TIMEOUT_MS).contains(&t.heartbeat_timeout_ms) {
+            return Err(field(
+                "timeouts.heartbeat_timeout_ms",
+                format!(
+                    "must be {HEARTBEAT_TIMEOUT_PERIODS} x timeouts.heartbeat_producer_ms \
+                     ({hb_min})..={MAX_HEARTBEAT_TIMEOUT_MS} ms"
+                ),
+            ));
         }
-        if t.sdo_timeout_ms == 0 {
-            return Err(field("timeouts.sdo_timeout_ms", "must be positive"));
+        if !BOOT_TIMEOUT_MS.contains(&t.boot_timeout_ms) {
+            return Err(field(
+                "timeouts.boot_timeout_ms",
+                range_why(&BOOT_TIMEOUT_MS, " ms"),
+            ));
+        }
+        if !SDO_TIMEOUT_MS.contains(&t.sdo_timeout_ms) {
+            return Err(field(
+                "timeouts.sdo_timeout_ms",
+                range_why(&SDO_TIMEOUT_MS, " ms"),
+            ));
         }
         if !(1..=MAX_FEEDBACK_LOSS_CYCLES).contains(&t.feedback_loss_cycles) {
             return Err(field(
@@ -345,10 +420,22 @@ impl Config {
             if !pos_finite(j.max_torque_nm) {
                 return Err(field(f("max_torque_nm"), "must be positive and finite"));
             }
-            if j.max_torque_nm / j.rated_torque_nm * 1000.0 > i16::MAX as f64 {
+            // As `Bridge::new` writes it to 0x6072.
+            let permille = max_torque_permille(j.max_torque_nm, j.rated_torque_nm);
+            if permille < 1.0 {
                 return Err(field(
                     f("max_torque_nm"),
-                    "exceeds 32767 per mille of rated_torque_nm",
+                    format!(
+                        "rounds to 0 per mille of rated_torque_nm (the joint would never get \
+                         torque): must be 1..=32767 per mille, at least {} Nm",
+                        j.rated_torque_nm / 1000.0 / 2.0
+                    ),
+                ));
+            }
+            if permille > i16::MAX as f64 {
+                return Err(field(
+                    f("max_torque_nm"),
+                    "exceeds 32767 per mille of rated_torque_nm (0x6071 is an i16)",
                 ));
             }
         }
@@ -519,5 +606,207 @@ mod tests {
         );
         assert_eq!(Config::from_toml(TWO_BUSES).unwrap().candump, None);
         assert!(err(&format!("candump = \"\"\n{TWO_BUSES}")).contains("`candump`"));
+    }
+
+    /// The field a refused configuration names; panics when it is accepted or not a field
+    /// error, or when its message has a run of spaces (a broken string continuation).
+    fn field_of(text: &str) -> String {
+        match Config::from_toml(text) {
+            Err(ConfigError::Field { field, why }) => {
+                assert!(!why.contains("  "), "{why:?}");
+                field
+            }
+            other => panic!("expected a field error, got {other:?} for\n{text}"),
+        }
+    }
+
+    fn timeouts(kv: &str) -> String {
+        format!("[timeouts]\n{kv}\n{TWO_BUSES}")
+    }
+
+    #[test]
+    fn timing_fields_have_upper_bounds_that_name_the_field() {
+        let refused = [
+            (
+                "cycle_us = 10001\n[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 20000"
+                    .to_string(),
+                "cycle_us",
+            ),
+            ("status_period_ms = 1001".into(), "status_period_ms"),
+            ("status_period_ms = 9".into(), "status_period_ms"),
+            (
+                "[timeouts]\nwatchdog_us = 100001\nwatchdog_quick_stop_us = 200000".into(),
+                "timeouts.watchdog_us",
+            ),
+            (
+                format!(
+                    "[timeouts]\nwatchdog_us = {m}\nwatchdog_quick_stop_us = {m}",
+                    m = i64::MAX
+                ),
+                "timeouts.watchdog_us",
+            ),
+            (
+                "[timeouts]\nwatchdog_quick_stop_us = 1000001".into(),
+                "timeouts.watchdog_quick_stop_us",
+            ),
+            (
+                "[timeouts]\nheartbeat_producer_ms = 1001\nheartbeat_timeout_ms = 3000".into(),
+                "timeouts.heartbeat_producer_ms",
+            ),
+            (
+                "[timeouts]\nheartbeat_producer_ms = 9\nheartbeat_timeout_ms = 100".into(),
+                "timeouts.heartbeat_producer_ms",
+            ),
+            (
+                "[timeouts]\nheartbeat_timeout_ms = 3001".into(),
+                "timeouts.heartbeat_timeout_ms",
+            ),
+            (
+                "[timeouts]\nboot_timeout_ms = 60001".into(),
+                "timeouts.boot_timeout_ms",
+            ),
+            (
+                "[timeouts]\nsdo_timeout_ms = 5001".into(),
+                "timeouts.sdo_timeout_ms",
+            ),
+        ];
+        for (kv, want) in &refused {
+            assert_eq!(field_of(&format!("{kv}\n{TWO_BUSES}")), *want, "{kv}");
+            // The message says the range.
+            let e = err(&format!("{kv}\n{TWO_BUSES}"));
+            assert!(e.contains("..="), "{e}");
+        }
+        // The limits themselves are accepted.
+        let accepted = [
+            "cycle_us = 10000\n[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 20000",
+            "cycle_us = 100",
+            "status_period_ms = 10",
+            "status_period_ms = 1000",
+            "[timeouts]\nwatchdog_us = 100000\nwatchdog_quick_stop_us = 1000000",
+            "[timeouts]\nheartbeat_producer_ms = 10\nheartbeat_timeout_ms = 20",
+            "[timeouts]\nheartbeat_producer_ms = 1000\nheartbeat_timeout_ms = 3000",
+            "[timeouts]\nboot_timeout_ms = 60000\nsdo_timeout_ms = 5000",
+        ];
+        for kv in accepted {
+            let text = format!("{kv}\n{TWO_BUSES}");
+            if let Err(e) = Config::from_toml(&text) {
+                panic!("{kv}: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn watchdog_of_u64_max_is_refused() {
+        // TOML integers stop at i64::MAX; a config built in code can say u64::MAX.
+        let mut c = Config::from_toml(TWO_BUSES).unwrap();
+        c.timeouts.watchdog_us = u64::MAX;
+        c.timeouts.watchdog_quick_stop_us = u64::MAX;
+        match c.validate() {
+            Err(ConfigError::Field { field, .. }) => assert_eq!(field, "timeouts.watchdog_us"),
+            other => panic!("{other:?}"),
+        }
+        c.timeouts.watchdog_us = 3_000;
+        match c.validate() {
+            Err(ConfigError::Field { field, .. }) => {
+                assert_eq!(field, "timeouts.watchdog_quick_stop_us")
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn torque_limit_must_round_to_1_to_32767_per_mille() {
+        // joint[0]: rated 2 Nm, so 1 per mille is 2 mNm.
+        let j0 = "max_torque_nm = 4.0\n        [[joint]]";
+        let with =
+            |v: &str| TWO_BUSES.replacen(j0, &format!("max_torque_nm = {v}\n        [[joint]]"), 1);
+        // 0.45 and 0.25 per mille round to 0: the drive's 0x6072 would be 0.
+        for bad in ["0.0009", "0.0005", "0.0"] {
+            assert_eq!(field_of(&with(bad)), "joint[0].max_torque_nm", "{bad}");
+        }
+        let e = err(&with("0.0009"));
+        assert!(e.contains("rounds to 0 per mille"), "{e}");
+        // Not finite, negative, or beyond 0x6071's i16 range.
+        for bad in ["nan", "inf", "-inf", "-1.0", "65.536", "1e300"] {
+            assert_eq!(field_of(&with(bad)), "joint[0].max_torque_nm", "{bad}");
+        }
+        // 1 per mille, rated, above rated (a drive's peak torque), 32767 per mille.
+        for ok in ["0.002", "2.0", "6.0", "65.534"] {
+            let c = Config::from_toml(&with(ok)).unwrap_or_else(|e| panic!("{ok}: {e}"));
+            assert_eq!(c.joints[0].max_torque_nm, ok.parse::<f64>().unwrap());
+        }
+    }
+
+    #[test]
+    fn heartbeat_timeout_needs_two_producer_periods() {
+        for bad in ["101", "150", "199"] {
+            let t = timeouts(&format!(
+                "heartbeat_producer_ms = 100\nheartbeat_timeout_ms = {bad}"
+            ));
+            assert_eq!(field_of(&t), "timeouts.heartbeat_timeout_ms", "{bad}");
+            assert!(
+                err(&t).contains("2 x timeouts.heartbeat_producer_ms"),
+                "{bad}"
+            );
+        }
+        for ok in ["200", "250", "3000"] {
+            let t = timeouts(&format!(
+                "heartbeat_producer_ms = 100\nheartbeat_timeout_ms = {ok}"
+            ));
+            Config::from_toml(&t).unwrap_or_else(|e| panic!("{ok}: {e}"));
+        }
+    }
+
+    /// The shipped configs and the ones the hil tests write (tests/src/bench/mod.rs's
+    /// `guest_bridge_config`: watchdog 20/100 ms, feedback_loss_cycles 100; tests/tests/
+    /// hil_bridge.rs: 20/40 ms) pass the bounds and the bus-load check.
+    #[test]
+    fn shipped_and_bench_configs_pass() {
+        let shipped = include_str!("../bridge.toml");
+        let guest = |wd: u64, qs: u64| {
+            let mut out = String::new();
+            for line in shipped.lines() {
+                let key = line.split('=').next().unwrap_or("").trim();
+                let over = match key {
+                    "watchdog_us" => format!("watchdog_us = {wd}"),
+                    "watchdog_quick_stop_us" => format!("watchdog_quick_stop_us = {qs}"),
+                    "feedback_loss_cycles" => "feedback_loss_cycles = 100".into(),
+                    _ => line.into(),
+                };
+                out.push_str(&over);
+                out.push('\n');
+            }
+            out
+        };
+        let hil_bridge_test = "[timeouts]\nwatchdog_us = 20000\nwatchdog_quick_stop_us = 40000\n\
+            feedback_loss_cycles = 100\n\
+            [[bus]]\nname = \"a\"\ninterface = \"vcan0\"\n\
+            [[bus]]\nname = \"b\"\ninterface = \"vcan1\"\n\
+            [[joint]]\nname = \"joint1\"\nbus = \"a\"\nnode = 1\nrated_torque_nm = 15.0\n\
+            counts_per_rev = 1024000\nmax_torque_nm = 15.0\n\
+            [[joint]]\nname = \"joint2\"\nbus = \"b\"\nnode = 2\nrated_torque_nm = 5.0\n\
+            counts_per_rev = 1024000\nmax_torque_nm = 5.0\ndirection = -1\n";
+        let texts = [
+            ("bridge.toml", shipped.to_string()),
+            (
+                "bridge-planar2dof.toml",
+                include_str!("../bridge-planar2dof.toml").into(),
+            ),
+            ("bench guest", guest(20_000, 100_000)),
+            ("hil_bridge test", hil_bridge_test.into()),
+        ];
+        for (name, text) in texts {
+            let c = Config::from_toml(&text).unwrap_or_else(|e| panic!("{name}: {e}"));
+            crate::Bridge::new(c, 1).unwrap_or_else(|e| panic!("{name}: {e}"));
+        }
+        let g = Config::from_toml(&guest(20_000, 100_000)).unwrap();
+        assert_eq!(
+            (
+                g.timeouts.watchdog_us,
+                g.timeouts.watchdog_quick_stop_us,
+                g.timeouts.feedback_loss_cycles
+            ),
+            (20_000, 100_000, 100)
+        );
     }
 }
