@@ -394,7 +394,8 @@ impl Bridge {
                 field: format!("joint[{i}].node"),
                 why: "must be 1..=127".into(),
             })?;
-            let max_permille = (j.max_torque_nm / j.rated_torque_nm * 1000.0).round() as u16;
+            let max_permille =
+                crate::config::max_torque_permille(j.max_torque_nm, j.rated_torque_nm) as u16;
             node_joint[bus][j.node as usize] = i as u8;
             joints.push(JointCtx {
                 bus,
