@@ -1209,7 +1209,12 @@ mod tests {
         let mut procs = vec![spawn(&spec, dir.path()).unwrap()];
         // Until the trap is set (the shell printed "up").
         let log = dir.path().join("deaf.log");
+        let t = Instant::now();
         while !std::fs::read_to_string(&log).is_ok_and(|l| l.contains("up")) {
+            assert!(
+                t.elapsed() < Duration::from_secs(10),
+                "the shell never started"
+            );
             std::thread::sleep(Duration::from_millis(5));
         }
         let mut exits = Vec::new();
