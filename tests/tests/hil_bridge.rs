@@ -178,7 +178,9 @@ fn boot_and_run() -> Run {
         one(
             "busdown",
             "",
-            "(sleep 3; ip link set vcan1 down) &",
+            // Above the programs' SCHED_FIFO: a time-shared `ip` waited behind them, in a busy
+            // guest past the probe's whole trip window.
+            "chrt -f 80 sh -c 'sleep 3; ip link set vcan1 down' &",
             trip,
             6.0,
             dump,
