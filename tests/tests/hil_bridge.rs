@@ -411,9 +411,10 @@ fn assert_cause(t: &str, causes: &[i8], node: f64) {
 
 /// How many cycles a drive's reported state may trail the bridge's quick stop in the joint
 /// statuses: the state comes from the drive's TPDO, and the drives' program in the UML guest
-/// answers late in 1-3 % of cycles (a status then carries the previous state). The 2-cycle
-/// bound of issue 7 is asserted at the bus, on the RPDOs the bridge sent.
-const STATE_LAG_CYCLES: f64 = 20.0;
+/// (below the bridge's priority) answers late in 1-3 % of cycles, in runs of several cycles
+/// when the guest is busy (a status then carries the previous state). The 2-cycle bound of
+/// issue 7 is asserted at the bus, on the RPDOs the bridge sent.
+const STATE_LAG_CYCLES: f64 = 50.0;
 
 /// Both drives' quick-stop cycles after `t_fault` (node 1 on vcan0, node 2 on vcan1).
 fn quick_stop_cycles(log: &[Logged], t_fault: f64) -> [Option<usize>; 2] {
