@@ -351,13 +351,13 @@ pub fn prepare(req: &BenchRequest) -> anyhow::Result<(BenchScenario, Plan)> {
     Ok((sc, plan))
 }
 
-/// Watchdog of hil-bridge in the UML guest [us]: zero torque, quick stop. The guest freezes
-/// whole for 40-55 ms about once a second while the host runs other work (measured in bench
-/// runs beside two rustc: SYNC gaps of 41-53 ms; the host's RT throttling of the FIFO guest),
-/// and after a freeze the bridge runs before the controller can answer. 20 ms gives zero
-/// torque for the cycle or two until the controller's next command; a quick stop needs a
-/// command stream gone for 100 ms. The 3/5 ms of `hil-bridge/bridge.toml` are covered under
-/// simulated time in hil-bridge's tests; the bridge's exit stats count the zero-torque cycles.
+/// Watchdog of hil-bridge in the UML guest [us]: zero torque, quick stop. It runs from the
+/// session's first command; the guest freezes whole for milliseconds when the host is busy
+/// (hypervisor steal), and after a freeze the bridge runs before the controller's next
+/// command has crossed the link. 20 ms gives zero torque for the cycle or two until that
+/// command; a quick stop needs a command stream gone for 100 ms. The 3/5 ms of
+/// `hil-bridge/bridge.toml` are covered under simulated time in hil-bridge's tests; the
+/// bridge's exit stats count the zero-torque cycles.
 pub const GUEST_WATCHDOG_US: (u64, u64) = (20_000, 100_000);
 
 /// `timeouts.feedback_loss_cycles` of hil-bridge in the UML guest (shipped: 10).

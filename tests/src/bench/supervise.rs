@@ -325,7 +325,6 @@ struct Seen {
     error_norm_m: Option<f64>,
     overruns: i64,
     qp_fallbacks: i64,
-    drives: Vec<DriveStatus>,
     /// The latest bridge status (its latched safety stop names why a run failed).
     bridge: Option<BridgeStatus>,
     /// A DISARM came back on the bus (ours): everything published before it is recorded.
@@ -358,7 +357,6 @@ impl Recorder {
                 error_norm_m: None,
                 overruns: 0,
                 qp_fallbacks: 0,
-                drives: Vec::new(),
                 bridge: None,
                 disarm_seen: false,
             },
@@ -387,6 +385,11 @@ impl Recorder {
 }
 
 impl Seen {
+    /// The drives of the latest bridge status.
+    fn drives(&self) -> &[DriveStatus] {
+        self.bridge.as_ref().map_or(&[], |b| &b.drives)
+    }
+
     fn record(&mut self, channel: &str, data: &[u8]) {
         if let Err(e) = self.log.write_event(now_us(), channel, data)
             && self.write_error.is_none()
@@ -418,7 +421,6 @@ impl Seen {
             }
             ch::HIL_BRIDGE_STATUS => {
                 if let Ok(b) = BridgeStatus::decode(data) {
-                    self.drives.clone_from(&b.drives);
                     self.bridge = Some(b);
                 }
             }
@@ -773,9 +775,9 @@ fn run_inner(
     }
     let drives_wait = plan.arm_when == ArmWhen::DrivesReady;
     let ready = Phase {
-        done: &|r| !drives_wait || drives_ready(&r.drives),
+        done: &|r| !drives_wait || drives_ready(r.drives()),
         timed_out: &|r, _| {
-            let states: Vec<i8> = r.drives.iter().map(|d| d.cia402_state).collect();
+            let states: Vec<i8> = r.drives().iter().map(|d| d.cia402_state).collect();
             let e = format!(
                 "hil-bridge reports drives not ready to arm within {startup_s:.0} s (CiA 402 \
                  states in the last HIL_BRIDGE_STATUS: {states:?}; see hil-bridge.log)"
@@ -868,7 +870,7 @@ fn run_inner(
             }
             let r = &rec.seen;
             if plan.arm_when == ArmWhen::DrivesReady
-                && let Some(e) = bridge_failure(r.bridge.as_ref(), &r.drives)
+                && let Some(e) = r.bridge.as_ref().and_then(bridge_failure)
             {
                 outcome.failed_process = Some("hil-bridge".into());
                 return Err(e);
@@ -943,8 +945,8 @@ fn run_inner(
 
 /// Why the bridge stopped the drives, from its latest status: the latched safety stop with its
 /// bus, node and code, else a drive it reports quick-stopped or faulted.
-fn bridge_failure(b: Option<&BridgeStatus>, drives: &[DriveStatus]) -> Option<String> {
-    if let Some(b) = b.filter(|b| b.safety_stop != BridgeStatus::STOP_NONE) {
+fn bridge_failure(b: &BridgeStatus) -> Option<String> {
+    if b.safety_stop != BridgeStatus::STOP_NONE {
         let bus = usize::try_from(b.safety_stop_bus)
             .ok()
             .and_then(|i| b.buses.get(i))
@@ -956,7 +958,7 @@ fn bridge_failure(b: Option<&BridgeStatus>, drives: &[DriveStatus]) -> Option<St
             b.safety_stop_code
         ));
     }
-    drives.iter().find(|d| drive_faulted(d)).map(|d| {
+    b.drives.iter().find(|d| drive_faulted(d)).map(|d| {
         format!(
             "hil-bridge reports drive node {} (joint {}) in CiA 402 state {} with error code \
              {:#06x} (see hil-bridge.log)",
@@ -1251,12 +1253,12 @@ mod tests {
             ],
             ..Default::default()
         };
-        assert_eq!(bridge_failure(Some(&b), &[]), None);
+        assert_eq!(bridge_failure(&b), None);
         b.safety_stop = BridgeStatus::STOP_EMERGENCY;
         b.safety_stop_bus = 1;
         b.safety_stop_node = 2;
         b.safety_stop_code = 0x2310;
-        let e = bridge_failure(Some(&b), &[]).unwrap();
+        let e = bridge_failure(&b).unwrap();
         assert!(
             e.contains("EMCY") && e.contains("\"vcan1\"") && e.contains("node 2"),
             "{e}"
@@ -1265,7 +1267,7 @@ mod tests {
         b.safety_stop = BridgeStatus::STOP_WATCHDOG;
         b.safety_stop_bus = -1;
         b.safety_stop_node = 0;
-        let e = bridge_failure(Some(&b), &[]).unwrap();
+        let e = bridge_failure(&b).unwrap();
         assert!(e.contains("command watchdog") && e.contains("bus -"), "{e}");
         // No latch, but a drive in Fault: named by node and joint.
         let d = DriveStatus {
@@ -1274,7 +1276,11 @@ mod tests {
             cia402_state: DriveStatus::FAULT,
             ..Default::default()
         };
-        let e = bridge_failure(None, &[d]).unwrap();
+        let b = BridgeStatus {
+            drives: vec![d],
+            ..Default::default()
+        };
+        let e = bridge_failure(&b).unwrap();
         assert!(e.contains("node 5 (joint 4)"), "{e}");
     }
 
